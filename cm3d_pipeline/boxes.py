@@ -1,0 +1,108 @@
+"""The one internal box convention and its Arrow schema.
+
+Convention (METHOD.md section 5): centre (x, y, z) in a named frame (global unless said otherwise),
+`length` along the heading, `width` across it, `height` along +z, `yaw` about +z from +x in
+radians. nuScenes [w, l, h] sizes and scalar-first quaternions exist only at the edges.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+from numpy.typing import NDArray
+
+BOX_SCHEMA = pa.schema(
+    [
+        ("scene", pa.string()),
+        ("frame", pa.int32()),
+        ("timestamp", pa.int64()),  # keyframe LiDAR timestamp, ns
+        ("class", pa.string()),
+        ("score", pa.float64()),
+        ("x", pa.float64()),
+        ("y", pa.float64()),
+        ("z", pa.float64()),
+        ("length", pa.float64()),
+        ("width", pa.float64()),
+        ("height", pa.float64()),
+        ("yaw", pa.float64()),
+        ("vx", pa.float64()),
+        ("vy", pa.float64()),
+        ("source", pa.string()),
+        ("track_id", pa.string()),
+        ("heading_source", pa.string()),
+        ("num_points", pa.int64()),
+        ("attribute", pa.string()),  # nuScenes attribute name, "" when none
+    ]
+)
+
+
+def empty_boxes() -> pa.Table:
+    """A zero-row table with BOX_SCHEMA."""
+    return BOX_SCHEMA.empty_table()
+
+
+def boxes_table(columns: dict[str, object]) -> pa.Table:
+    """Build a BOX_SCHEMA table from column arrays; missing optional columns get defaults.
+
+    Raises:
+        ValueError: a required geometric column is missing or a column has the wrong length.
+    """
+    required = ("x", "y", "z", "length", "width", "height", "yaw")
+    missing = [name for name in required if name not in columns]
+    if missing:
+        raise ValueError(f"box columns missing: {', '.join(missing)}")
+    n = len(np.asarray(columns["x"]))
+    defaults: dict[str, object] = {
+        "scene": "", "frame": -1, "timestamp": 0, "class": "", "score": 1.0, "vx": 0.0,
+        "vy": 0.0, "source": "", "track_id": "", "heading_source": "", "num_points": -1,
+        "attribute": "",
+    }
+    arrays = []
+    for field in BOX_SCHEMA:
+        value = columns.get(field.name, defaults.get(field.name))
+        if np.isscalar(value) or value is None:
+            value = [value] * n
+        value = list(value) if not isinstance(value, np.ndarray) else value
+        if len(value) != n:
+            raise ValueError(f"box column {field.name!r} has {len(value)} rows, expected {n}")
+        arrays.append(pa.array(value, type=field.type))
+    return pa.Table.from_arrays(arrays, schema=BOX_SCHEMA)
+
+
+def box_corners(center: NDArray, lwh: NDArray, yaw: NDArray) -> NDArray:
+    """Corners of boxes, shape (B, 8, 3): bottom face first (counter-clockwise from front-left)."""
+    center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
+    lwh = np.asarray(lwh, dtype=np.float64).reshape(-1, 3)
+    yaw = np.asarray(yaw, dtype=np.float64).reshape(-1)
+    sx = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * 0.5
+    sy = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5
+    sz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * 0.5
+    local = np.stack([sx[None] * lwh[:, :1], sy[None] * lwh[:, 1:2], sz[None] * lwh[:, 2:3]], -1)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y, local[..., 2]], -1) + center[:, None, :]
+
+
+def points_in_boxes(points_xyz: NDArray, center: NDArray, lwh: NDArray, yaw: NDArray) -> NDArray:
+    """Boolean mask (B, N): point n lies inside (or on the surface of) box b.
+
+    Points and boxes must be in the same frame. Memory is B x N booleans; callers with very
+    many points per frame should chunk over boxes.
+    """
+    pts = np.asarray(points_xyz, dtype=np.float64)[:, :3]
+    center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
+    lwh = np.asarray(lwh, dtype=np.float64).reshape(-1, 3)
+    yaw = np.asarray(yaw, dtype=np.float64).reshape(-1)
+    if len(center) == 0 or len(pts) == 0:
+        return np.zeros((len(center), len(pts)), dtype=bool)
+    d = pts[None, :, :] - center[:, None, :]  # (B, N, 3)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    local_x = c * d[..., 0] + s * d[..., 1]
+    local_y = -s * d[..., 0] + c * d[..., 1]
+    half = lwh[:, None, :] / 2
+    return (
+        (np.abs(local_x) <= half[..., 0])
+        & (np.abs(local_y) <= half[..., 1])
+        & (np.abs(d[..., 2]) <= half[..., 2])
+    )

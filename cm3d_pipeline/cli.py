@@ -1,0 +1,56 @@
+"""The `cm3d` command line: one subcommand per user-facing job (see docs/cli.md).
+
+Each subcommand lives beside the code it drives, in a module with `add_arguments(parser)` and
+`run(args) -> int`; those modules import their heavy dependencies inside `run` so that
+`cm3d --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from types import ModuleType
+
+from cm3d_pipeline.errors import Cm3dError
+
+
+def _commands() -> dict[str, tuple[ModuleType, str]]:
+    from cm3d_pipeline import demo
+    from cm3d_pipeline.evaluation import command as eval_command
+    from cm3d_pipeline.importers import command as import_command
+    from cm3d_pipeline.synth import command as synth_command
+
+    return {
+        "demo": (demo, "generate synthetic scenes and run the labeling DAG through Dagster, offline"),
+        "import": (import_command, "convert a dataset (nuScenes, Argoverse 2, nuScenes sample) to cm3d MCAP logs"),
+        "synth": (synth_command, "generate seeded synthetic scenes as cm3d MCAP logs"),
+        "eval": (eval_command, "evaluate nuScenes-format predictions against ground truth"),
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser (exposed for docs and tests)."""
+    parser = argparse.ArgumentParser(prog="cm3d", description="CM3D shelf-supervised 3D pseudo-labeling pipeline")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in _commands().items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `cm3d` console script; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    try:
+        return int(args._run(args) or 0)
+    except Cm3dError as exc:
+        print(f"cm3d {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
