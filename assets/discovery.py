@@ -1,0 +1,104 @@
+"""Sensors that register scenes from the log directory and chain the per-scene runs.
+
+scene_log_sensor: new or changed `<scene>.mcap` -> add scene (and frame) partitions, run
+ingest_job for that scene. The cursor (scene -> file version) is stored by Dagster, so it
+survives restarts; a changed file is re-ingested.
+scene_frames_sensor: a scene_manifest materialization -> one frames_job run over all frames of
+that scene (a single-run partition range).
+scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its scene.
+"""
+
+import json
+
+import dagster as dg
+from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
+
+from assets.partitions import FRAME_KEYS, SCENES, missing_frame_keys, scene_frame_range_tags
+from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.scenes import changed_logs, frame_key
+from cm3d_pipeline.sensors.reader import SceneLog
+from resources.label_store import split_partition_key
+from resources.sensor_logs import SensorLogStore
+
+RANGE_START_TAG = "dagster/asset_partition_range_start"
+
+def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
+    """The discovery sensor, launching `ingest_job` per new or changed scene."""
+
+    @dg.sensor(job=ingest_job, minimum_interval_seconds=minimum_interval_seconds, default_status=dg.DefaultSensorStatus.RUNNING)
+    def scene_log_sensor(context: dg.SensorEvaluationContext, sensor_logs: SensorLogStore) -> dg.SensorResult:
+        seen: dict[str, str] = json.loads(context.cursor) if context.cursor else {}
+        try:
+            found = sensor_logs.discover()
+        except Cm3dError as exc:
+            return dg.SensorResult(skip_reason=str(exc), cursor=context.cursor)
+        new_scenes, frame_counts, run_requests = [], {}, []
+        known = set(context.instance.get_dynamic_partitions(SCENES.name))
+        for log_file in changed_logs(found, seen):
+            seen[log_file.scene] = log_file.version
+            try:
+                with SceneLog(log_file.path) as log:
+                    frame_counts[log_file.scene] = log.num_keyframes
+            except Cm3dError as exc:  # a bad log must not stop discovery of the others
+                context.log.error(f"not registering {log_file.path}: {exc}")
+                continue
+            if log_file.scene not in known:
+                new_scenes.append(log_file.scene)
+            run_requests.append(dg.RunRequest(partition_key=log_file.scene, run_key=f"{log_file.scene}@{log_file.version}"))
+        existing_frames = context.instance.get_dynamic_partitions(FRAME_KEYS.name)
+        frames = missing_frame_keys(existing_frames, max(frame_counts.values(), default=0))
+        requests = []
+        if new_scenes:
+            requests.append(SCENES.build_add_request(new_scenes))
+        if frames:
+            requests.append(FRAME_KEYS.build_add_request(frames))
+        return dg.SensorResult(run_requests=run_requests, dynamic_partitions_requests=requests, cursor=json.dumps(seen, sort_keys=True),
+                               skip_reason=None if run_requests else f"no new or changed logs in {sensor_logs.directory}")
+
+    return scene_log_sensor
+
+def build_scene_frames_sensor(frames_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
+    """Launch `frames_job` over all frames of each scene whose manifest was materialized.
+
+    The cursor is the storage id of the last manifest materialization handled, so every
+    scene gets its run even when several manifests land between two ticks.
+    """
+
+    @dg.sensor(job=frames_job, minimum_interval_seconds=minimum_interval_seconds, default_status=dg.DefaultSensorStatus.RUNNING)
+    def scene_frames_sensor(context: dg.SensorEvaluationContext) -> dg.SensorResult:
+        after = int(context.cursor) if context.cursor else None
+        records = context.instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey("scene_manifest"), after_storage_id=after), limit=1000, ascending=True
+        ).records
+        requests = []
+        for record in records:
+            after = record.storage_id
+            scene = record.partition_key
+            metadata = record.asset_materialization.metadata if record.asset_materialization else {}
+            counts = metadata.get("keyframes_per_scene")
+            num_frames = counts.value.get(scene) if counts is not None and scene else None
+            if not num_frames:
+                context.log.warning(f"scene_manifest materialization {record.storage_id} has no keyframe count for {scene!r}")
+                continue
+            requests.append(dg.RunRequest(run_key=f"{scene}@{record.storage_id}", tags=scene_frame_range_tags(scene, num_frames)))
+        return dg.SensorResult(run_requests=requests, cursor=str(after) if after is not None else None,
+                               skip_reason=None if requests else "no new scene_manifest materializations")
+
+    return scene_frames_sensor
+
+
+def build_scene_rollup_sensor(frames_job: UnresolvedAssetJobDefinition, rollup_job: UnresolvedAssetJobDefinition) -> dg.SensorDefinition:
+    """Launch `rollup_job` for the scene of each successful `frames_job` run."""
+
+    @dg.run_status_sensor(run_status=dg.DagsterRunStatus.SUCCESS, monitored_jobs=[frames_job], request_job=rollup_job,
+                          default_status=dg.DefaultSensorStatus.RUNNING)
+    def scene_rollup_sensor(context: dg.RunStatusSensorContext):
+        start = context.dagster_run.tags.get(RANGE_START_TAG) or context.dagster_run.tags.get("dagster/partition")
+        if not start:
+            return dg.SkipReason("frames run without a partition tag")
+        scene, _ = split_partition_key(start)
+        return dg.RunRequest(partition_key=scene, run_key=f"{scene}@{context.dagster_run.run_id}")
+
+    return scene_rollup_sensor
+
+__all__ = ["build_scene_log_sensor", "build_scene_frames_sensor", "build_scene_rollup_sensor", "frame_key"]

@@ -1,0 +1,59 @@
+"""Ground-truth assets: per-frame boxes read from the logs, and their per-scene fan-in."""
+
+from collections import Counter
+
+import dagster as dg
+import pyarrow as pa
+
+from assets._frames import check_all_frames, frames_by_scene
+from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME, SCENES
+from cm3d_pipeline.boxes import empty_boxes
+from resources.sensor_logs import SensorLogStore
+
+@dg.asset(
+    partitions_def=FRAMES,
+    ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)},
+    code_version="1",
+    group_name="ground_truth",
+    backfill_policy=FRAME_BACKFILL,
+)
+def ground_truth_boxes(
+    context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, scene_manifest: dict[str, dict]
+) -> dict[str, pa.Table]:
+    """Ground-truth boxes of each keyframe (global frame, BOX_SCHEMA); empty where a log has none."""
+    out: dict[str, pa.Table] = {}
+    for scene, frames in frames_by_scene(context, scene_manifest).items():
+        with sensor_logs.open(scene) as log:
+            for key, index in frames:
+                table = log.keyframe(index).annotations if log.info.has_annotations else None
+                out[key] = table if table is not None else empty_boxes()
+    counts = Counter(c for t in out.values() for c in t.column("class").to_pylist())
+    context.add_output_metadata({
+        "frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
+        "boxes_per_class": dg.MetadataValue.json(dict(sorted(counts.items()))),
+    })
+    return out
+
+@dg.asset(
+    partitions_def=SCENES,
+    ins={
+        "ground_truth_boxes": dg.AssetIn(partition_mapping=SCENE_OF_FRAME),
+        "scene_manifest": dg.AssetIn(),
+    },
+    code_version="1",
+    group_name="ground_truth",
+    backfill_policy=dg.BackfillPolicy.single_run(),
+)
+def scene_ground_truth(
+    context: dg.AssetExecutionContext, ground_truth_boxes: dict[str, pa.Table], scene_manifest: dict[str, dict]
+) -> dict[str, pa.Table]:
+    """All ground-truth boxes of each scene in one table, frame order (fan-in of the frames)."""
+    out = {}
+    for scene, manifest in scene_manifest.items():
+        frames = {k: t for k, t in ground_truth_boxes.items() if k.endswith(f"|{scene}")}
+        check_all_frames("ground_truth_boxes", scene, manifest, frames)
+        tables = [frames[k] for k in sorted(frames)]
+        out[scene] = pa.concat_tables(tables) if tables else empty_boxes()
+    total = sum(t.num_rows for t in out.values())
+    context.add_output_metadata({"scenes": len(out), "boxes": total})
+    return out

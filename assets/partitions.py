@@ -1,0 +1,49 @@
+"""Partitions: a dynamic `scene` dimension (one key per MCAP log) and `frame` (keyframe index).
+
+Per-frame assets use FRAMES = scene x frame; the key string is `"<frame>|<scene>"` (Dagster
+orders dimensions by name). Frame keys are added by the discovery sensor up to the largest
+keyframe count of any registered scene, in increasing order, so `"000"..."NNN"` ranges work.
+Rule for frames a scene does not have: the sensor and `cm3d demo` never launch them; a run
+asked for them by hand fails with a message naming the scene's frame count when it covers a
+single partition, and skips them (no stored value) when it covers a range.
+"""
+
+import dagster as dg
+
+from cm3d_pipeline.scenes import frame_key
+
+SCENES = dg.DynamicPartitionsDefinition(name="scene")
+FRAME_KEYS = dg.DynamicPartitionsDefinition(name="frame")
+FRAMES = dg.MultiPartitionsDefinition({"scene": SCENES, "frame": FRAME_KEYS})
+
+# A frame asset's scene-level inputs: all frames of a scene <-> that scene.
+SCENE_OF_FRAME = dg.MultiToSingleDimensionPartitionMapping(partition_dimension_name="scene")
+
+# One run per scene covers all its frames (batched inference, models loaded once).
+FRAME_BACKFILL = dg.BackfillPolicy.single_run()
+
+def frame_partition_key(scene: str, index: int) -> dg.MultiPartitionKey:
+    """The multi-partition key of a scene's keyframe."""
+    return dg.MultiPartitionKey({"scene": scene, "frame": frame_key(index)})
+
+def scene_frame_range_tags(scene: str, num_frames: int) -> dict[str, str]:
+    """Run tags that select all frames of one scene as a single-run partition range."""
+    return {
+        "dagster/asset_partition_range_start": str(frame_partition_key(scene, 0)),
+        "dagster/asset_partition_range_end": str(frame_partition_key(scene, num_frames - 1)),
+    }
+
+def register_scene_partitions(instance: dg.DagsterInstance, frame_counts: dict[str, int]) -> None:
+    """Add scene keys and any frame keys they need to the instance (idempotent)."""
+    have_scenes = set(instance.get_dynamic_partitions(SCENES.name))
+    new_scenes = [s for s in frame_counts if s not in have_scenes]
+    if new_scenes:
+        instance.add_dynamic_partitions(SCENES.name, new_scenes)
+    frames = missing_frame_keys(instance.get_dynamic_partitions(FRAME_KEYS.name), max(frame_counts.values(), default=0))
+    if frames:
+        instance.add_dynamic_partitions(FRAME_KEYS.name, frames)
+
+def missing_frame_keys(existing: list[str], num_frames: int) -> list[str]:
+    """Frame keys "000".. up to num_frames - 1 that `existing` lacks, in increasing order."""
+    have = set(existing)
+    return [frame_key(i) for i in range(num_frames) if frame_key(i) not in have]

@@ -1,0 +1,35 @@
+"""Scene-level assets: the manifest of each registered sensor log."""
+
+import dagster as dg
+
+from assets.partitions import SCENES
+from cm3d_pipeline.scenes import build_manifest
+from resources.sensor_logs import SensorLogStore
+
+@dg.asset(
+    partitions_def=SCENES,
+    code_version="1",
+    group_name="scenes",
+    backfill_policy=dg.BackfillPolicy.single_run(),
+    kinds={"mcap"},
+)
+def scene_manifest(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore) -> dict[str, dict]:
+    """What each scene's log holds: keyframes, cameras, time span, map, ground truth."""
+    out = {}
+    for scene in context.partition_keys:
+        with sensor_logs.open(scene) as log:
+            out[scene] = build_manifest(log)
+    # The frames sensor reads keyframes_per_scene to launch one run over each scene's frames.
+    metadata: dict[str, object] = {
+        "scenes": len(out),
+        "keyframes_per_scene": dg.MetadataValue.json({s: m["num_keyframes"] for s, m in out.items()}),
+    }
+    if len(out) == 1:
+        m = next(iter(out.values()))
+        metadata.update({
+            "keyframes": m["num_keyframes"], "sweeps": m["num_sweeps"], "cameras": len(m["cameras"]),
+            "duration_s": round(m["duration_s"], 2), "dataset": m["dataset"],
+            "has_annotations": m["has_annotations"], "lanes": m["num_lanes"],
+        })
+    context.add_output_metadata(metadata)
+    return out

@@ -1,0 +1,103 @@
+"""Scene discovery in a log directory, frame keys, and the scene manifest.
+
+A scene's name is its log file's stem (`<log_dir>/<scene>.mcap`); frames are keyframe
+indices written zero-padded (`"007"`), so Dagster's multi-partition key is `"007|scene"`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from cm3d_pipeline.errors import Cm3dError, PartitionError
+from cm3d_pipeline.sensors.reader import SceneLog
+from cm3d_pipeline.sensors import topics
+
+FRAME_KEY_WIDTH = 3
+MAX_FRAMES = 10**FRAME_KEY_WIDTH
+_SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+
+
+def frame_key(index: int) -> str:
+    """Zero-padded frame key of a keyframe index, e.g. 7 -> "007"."""
+    if not 0 <= index < MAX_FRAMES:
+        raise Cm3dError(f"keyframe index {index} outside 0..{MAX_FRAMES - 1}; subsample keyframes when importing")
+    return f"{index:0{FRAME_KEY_WIDTH}d}"
+
+
+def frame_index(key: str) -> int:
+    """Inverse of frame_key."""
+    if not (len(key) == FRAME_KEY_WIDTH and key.isdigit()):
+        raise PartitionError(key, f"a frame key is {FRAME_KEY_WIDTH} digits, e.g. '000'")
+    return int(key)
+
+
+@dataclass(frozen=True)
+class LogFile:
+    """A sensor log found on disk, with what identifies a version of it."""
+
+    scene: str
+    path: Path
+    size: int
+    mtime_ns: int
+
+    @property
+    def version(self) -> str:
+        return f"{self.size}-{self.mtime_ns}"
+
+
+def discover_logs(directory: str | Path) -> dict[str, LogFile]:
+    """All `<scene>.mcap` logs in `directory` (not recursive; hidden and partial files ignored).
+
+    Raises:
+        Cm3dError: the directory does not exist, or a file name is not a valid scene name.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise Cm3dError(f"sensor-log directory {directory} does not exist")
+    found: dict[str, LogFile] = {}
+    for path in sorted(directory.glob("*.mcap")):
+        if path.name.startswith("."):
+            continue
+        if not _SCENE_NAME.match(path.stem):
+            raise Cm3dError(f"{path}: the file name must be a scene name of letters, digits, '_', '-', '.'")
+        stat = path.stat()
+        found[path.stem] = LogFile(path.stem, path, stat.st_size, stat.st_mtime_ns)
+    return found
+
+
+def build_manifest(log: SceneLog) -> dict:
+    """What a scene holds: frames, cameras, time span and which optional parts are present."""
+    info = log.info
+    start, end = info.time_span_ns
+    images_per_camera = {
+        cam: sum(kf.camera_timestamps_ns.get(cam) is not None for kf in info.keyframes) for cam in info.cameras
+    }
+    return {
+        "scene": log.path.stem,
+        "name": info.name,
+        "dataset": info.dataset,
+        "path": str(log.path),
+        "num_keyframes": len(info.keyframes),
+        "num_sweeps": len(info.sweep_timestamps_ns),
+        "frames": [frame_key(kf.index) for kf in info.keyframes],
+        "keyframe_tokens": [kf.token for kf in info.keyframes],
+        "keyframe_timestamps_ns": [kf.lidar_timestamp_ns for kf in info.keyframes],
+        "cameras": list(info.cameras),
+        "images_per_camera": images_per_camera,
+        "start_ns": start,
+        "end_ns": end,
+        "duration_s": (end - start) / 1e9,
+        "has_annotations": info.has_annotations,
+        "has_map": info.has_map,
+        "num_lanes": len(log.lanes),
+        "has_instances": info.has_instances,
+        "topics": sorted(log.topics),
+        "format_version": topics.FORMAT_VERSION,
+    }
+
+
+def changed_logs(found: dict[str, LogFile], seen_versions: dict[str, str]) -> list[LogFile]:
+    """Logs that are new or whose size/mtime changed since `seen_versions` (scene -> version)."""
+    return [log for scene, log in sorted(found.items()) if seen_versions.get(scene) != log.version]

@@ -1,0 +1,31 @@
+"""Shared fixtures: where the real sample data lives, and skipping when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("CM3D_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
+NUSC_SAMPLE = SHARED_DATA / "nuscenes-scene0061-kf0"
+AV2_LOG = SHARED_DATA / "av2-7fab2350"
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"shared real data not found at {path} (set CM3D_SHARED_DATA to its folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def nusc_sample_dir() -> Path:
+    """The real nuScenes keyframe (scene-0061, 6 cameras, 69 GT boxes); skips when absent."""
+    return _require(NUSC_SAMPLE)
+
+
+@pytest.fixture(scope="session")
+def av2_log_dir() -> Path:
+    """The real Argoverse 2 log snippet (2 sweeps, no images); skips when absent."""
+    return _require(AV2_LOG)

@@ -1,0 +1,119 @@
+"""The code location loads, and its assets, IO manager and sensors work on tiny logs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import dagster as dg
+import pytest
+
+from assets.partitions import FRAME_KEYS, SCENES, frame_partition_key, register_scene_partitions
+from cm3d_pipeline import definitions as d
+from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.local_runs import run_scenes
+from tests.tiny_logs import write_tiny_log
+
+
+@pytest.fixture()
+def logs(tmp_path: Path) -> Path:
+    log_dir = tmp_path / "logs"
+    write_tiny_log(log_dir / "tiny-a.mcap", scene="tiny-a", num_keyframes=3)
+    write_tiny_log(log_dir / "tiny-b.mcap", scene="tiny-b", num_keyframes=2, seed=1)
+    return log_dir
+
+
+@pytest.fixture()
+def instance():
+    with dg.instance_for_test() as inst:
+        yield inst
+
+
+def test_definitions_load() -> None:
+    repo = d.defs.get_repository_def()
+    keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
+    assert {"scene_manifest", "ground_truth_boxes", "scene_ground_truth"} <= keys
+    assert {s.name for s in repo.sensor_defs} == {"scene_log_sensor", "scene_frames_sensor", "scene_rollup_sensor"}
+
+
+def test_run_scenes_stores_one_file_per_frame(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
+    labels = tmp_path / "labels"
+    results = run_scenes(instance, logs, labels)
+    assert [(r.scene, r.num_frames) for r in results] == [("tiny-a", 3), ("tiny-b", 2)]
+    store = LabelStore(labels)
+    assert store.frames("ground_truth_boxes", "tiny-a") == ["000", "001", "002"]
+    assert store.frames("ground_truth_boxes", "tiny-b") == ["000", "001"]  # frame 002 does not exist there
+    assert store.read("scene_manifest", "tiny-a")["num_keyframes"] == 3
+    gt = store.read("scene_ground_truth", "tiny-a")
+    assert gt.num_rows == 3 and gt.column("frame").to_pylist() == [0, 1, 2]
+    # Dagster knows each partition as materialized.
+    mats = instance.get_materialized_partitions(dg.AssetKey("ground_truth_boxes"))
+    assert str(frame_partition_key("tiny-b", 1)) in mats and "001|tiny-b" in mats
+
+
+def test_frame_a_scene_does_not_have_fails_clearly(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
+    labels = tmp_path / "labels"
+    run_scenes(instance, logs, labels, scenes=["tiny-a", "tiny-b"])
+    resources = d.build_resources(log_dir=str(logs), label_root=str(labels))
+    with pytest.raises(Exception, match="scene tiny-b has only 2 keyframes"):
+        dg.materialize(d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.FRAME_ASSETS, instance=instance, resources=resources,
+                       partition_key="002|tiny-b")
+    assert LabelStore(labels).find("ground_truth_boxes", "tiny-b", "002") is None
+
+
+def test_rollup_refuses_incomplete_frames(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
+    labels = tmp_path / "labels"
+    run_scenes(instance, logs, labels, scenes=["tiny-a"])
+    (labels / "ground_truth_boxes" / "tiny-a" / "001.parquet").unlink()
+    resources = d.build_resources(log_dir=str(logs), label_root=str(labels))
+    with pytest.raises(Exception, match=r"ground_truth_boxes is not materialized for frames \['001'\]"):
+        dg.materialize(d.ROLLUP_ASSETS + d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.ROLLUP_ASSETS, instance=instance,
+                       resources=resources, partition_key="tiny-a")
+
+
+def _tick(sensor: dg.SensorDefinition, instance: dg.DagsterInstance, cursor: str | None, logs: Path) -> dg.SensorResult:
+    """Call the sensor function and apply its partition requests, as the daemon would."""
+    ctx = dg.build_sensor_context(instance=instance, cursor=cursor, resources=d.build_resources(log_dir=str(logs)))
+    result = sensor(ctx)
+    for request in result.dynamic_partitions_requests or []:
+        instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))
+    return result
+
+
+def test_discovery_sensor_registers_new_and_changed_logs(logs: Path, instance: dg.DagsterInstance) -> None:
+    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    first = _tick(sensor, instance, None, logs)
+    assert sorted(r.partition_key for r in first.run_requests) == ["tiny-a", "tiny-b"]
+    assert instance.get_dynamic_partitions(SCENES.name) == ["tiny-a", "tiny-b"]
+    assert instance.get_dynamic_partitions(FRAME_KEYS.name) == ["000", "001", "002"]
+    # Same files: nothing to do; the cursor carries over (as after a daemon restart).
+    again = _tick(sensor, instance, first.cursor, logs)
+    assert not again.run_requests and "no new or changed logs" in again.skip_reason.skip_message
+    # A new scene with more frames and a rewritten old one.
+    write_tiny_log(logs / "tiny-c.mcap", scene="tiny-c", num_keyframes=5)
+    write_tiny_log(logs / "tiny-a.mcap", scene="tiny-a", num_keyframes=4, seed=7, overwrite=True)
+    third = _tick(sensor, instance, again.cursor, logs)
+    assert sorted(r.partition_key for r in third.run_requests) == ["tiny-a", "tiny-c"]
+    assert len({r.run_key for r in first.run_requests + third.run_requests}) == 4
+    assert instance.get_dynamic_partitions(FRAME_KEYS.name) == ["000", "001", "002", "003", "004"]
+    assert set(json.loads(third.cursor)) == {"tiny-a", "tiny-b", "tiny-c"}
+
+
+def test_discovery_sensor_skips_a_corrupt_log_but_registers_the_rest(logs: Path, instance: dg.DagsterInstance) -> None:
+    (logs / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100)
+    result = _tick(d.defs.get_sensor_def("scene_log_sensor"), instance, None, logs)
+    assert sorted(r.partition_key for r in result.run_requests) == ["tiny-a", "tiny-b"]
+    assert "broken" not in instance.get_dynamic_partitions(SCENES.name)
+
+
+def test_frames_sensor_requests_the_whole_scene(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
+    register_scene_partitions(instance, {"tiny-a": 3, "tiny-b": 2})
+    resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))
+    for scene in ("tiny-a", "tiny-b"):  # two manifests land between ticks
+        dg.materialize(d.SCENE_ASSETS, instance=instance, partition_key=scene, resources=resources)
+    sensor = d.defs.get_sensor_def("scene_frames_sensor")
+    result = sensor(dg.build_sensor_context(instance=instance))
+    ranges = [(r.tags["dagster/asset_partition_range_start"], r.tags["dagster/asset_partition_range_end"]) for r in result.run_requests]
+    assert ranges == [("000|tiny-a", "002|tiny-a"), ("000|tiny-b", "001|tiny-b")]
+    again = sensor(dg.build_sensor_context(instance=instance, cursor=result.cursor))
+    assert not again.run_requests

@@ -1,0 +1,51 @@
+"""The label store writes atomically and round-trips every value type it accepts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cm3d_pipeline.boxes import boxes_table, empty_boxes
+from cm3d_pipeline.labelstore import LabelStore, LabelStoreError
+
+
+def test_round_trip_each_type(tmp_path: Path) -> None:
+    store = LabelStore(tmp_path)
+    table = boxes_table({"x": [1.0], "y": [2.0], "z": [3.0], "length": [4.0], "width": [2.0], "height": [1.5], "yaw": [0.2], "class": ["car"]})
+    store.write("boxes", table, scene="s", frame="000")
+    store.write("boxes", empty_boxes(), scene="s", frame="001")
+    store.write("manifest", {"num_keyframes": 2, "np": np.int64(3)}, scene="s")
+    store.write("grid", np.arange(6, dtype=np.float32).reshape(2, 3), scene="s", frame="000")
+    store.write("blob", b"\x00\x01", scene=None)
+    assert store.read("boxes", "s", "000").equals(table)
+    assert store.read("boxes", "s", "001").num_rows == 0
+    assert store.read("manifest", "s") == {"num_keyframes": 2, "np": 3}
+    np.testing.assert_array_equal(store.read("grid", "s", "000"), np.arange(6).reshape(2, 3))
+    assert store.read("blob") == b"\x00\x01"
+    assert store.frames("boxes", "s") == ["000", "001"] and store.scenes("boxes") == ["s"]
+
+
+def test_type_change_replaces_the_old_file(tmp_path: Path) -> None:
+    store = LabelStore(tmp_path)
+    store.write("a", {"v": 1}, scene="s", frame="000")
+    store.write("a", np.zeros(2), scene="s", frame="000")
+    assert sorted(p.name for p in (tmp_path / "a" / "s").iterdir()) == ["000.npy"]
+
+
+def test_failed_write_keeps_previous_value_and_leaves_no_temp(tmp_path: Path) -> None:
+    store = LabelStore(tmp_path)
+    store.write("a", {"v": 1}, scene="s", frame="000")
+    with pytest.raises(TypeError):
+        store.write("a", {"v": object()}, scene="s", frame="000")
+    assert store.read("a", "s", "000") == {"v": 1}
+    assert [p.name for p in (tmp_path / "a" / "s").iterdir()] == ["000.json"]
+
+
+def test_missing_and_unsupported_values_name_the_asset(tmp_path: Path) -> None:
+    store = LabelStore(tmp_path)
+    with pytest.raises(LabelStoreError, match="asset boxes, scene s, frame 003: nothing stored"):
+        store.read("boxes", "s", "003")
+    with pytest.raises(LabelStoreError, match="asset x: cannot store a set"):
+        store.write("x", {1, 2}, scene="s")
