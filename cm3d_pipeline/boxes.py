@@ -84,25 +84,30 @@ def box_corners(center: NDArray, lwh: NDArray, yaw: NDArray) -> NDArray:
     return np.stack([x, y, local[..., 2]], -1) + center[:, None, :]
 
 
-def points_in_boxes(points_xyz: NDArray, center: NDArray, lwh: NDArray, yaw: NDArray) -> NDArray:
+def points_in_boxes(
+    points_xyz: NDArray, center: NDArray, lwh: NDArray, yaw: NDArray, *, max_pairs: int = 4_000_000
+) -> NDArray:
     """Boolean mask (B, N): point n lies inside (or on the surface of) box b.
 
-    Points and boxes must be in the same frame. Memory is B x N booleans; callers with very
-    many points per frame should chunk over boxes.
+    Points and boxes must be in the same frame, boxes upright in it (yaw only). Work is chunked
+    over boxes so temporaries stay near `max_pairs` box-point pairs whatever B and N are.
     """
     pts = np.asarray(points_xyz, dtype=np.float64)[:, :3]
     center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
     lwh = np.asarray(lwh, dtype=np.float64).reshape(-1, 3)
     yaw = np.asarray(yaw, dtype=np.float64).reshape(-1)
+    out = np.zeros((len(center), len(pts)), dtype=bool)
     if len(center) == 0 or len(pts) == 0:
-        return np.zeros((len(center), len(pts)), dtype=bool)
-    d = pts[None, :, :] - center[:, None, :]  # (B, N, 3)
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    local_x = c * d[..., 0] + s * d[..., 1]
-    local_y = -s * d[..., 0] + c * d[..., 1]
-    half = lwh[:, None, :] / 2
-    return (
-        (np.abs(local_x) <= half[..., 0])
-        & (np.abs(local_y) <= half[..., 1])
-        & (np.abs(d[..., 2]) <= half[..., 2])
-    )
+        return out
+    step = max(1, max_pairs // len(pts))
+    for b0 in range(0, len(center), step):
+        sl = slice(b0, b0 + step)
+        dx = pts[None, :, 0] - center[sl, None, 0]
+        dy = pts[None, :, 1] - center[sl, None, 1]
+        c, s = np.cos(yaw[sl])[:, None], np.sin(yaw[sl])[:, None]
+        half = lwh[sl] / 2
+        inside = np.abs(c * dx + s * dy) <= half[:, None, 0]
+        inside &= np.abs(-s * dx + c * dy) <= half[:, None, 1]
+        inside &= np.abs(pts[None, :, 2] - center[sl, None, 2]) <= half[:, None, 2]
+        out[sl] = inside
+    return out

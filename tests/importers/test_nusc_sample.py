@@ -1,0 +1,170 @@
+"""`cm3d import nusc-sample` on the real nuScenes keyframe (scene-0061): a round trip through the log.
+
+Measured when this test was written: all 68 mapped boxes hold exactly their num_lidar_pts points when
+counted with the boxes upright in the global frame (worst diff 0); counting with the boxes
+upright in the LiDAR frame instead (mmdet3d's convention) gives 97 % within 2, worst -16 (a
+495-point car), which is why the log keeps the global-frame boxes.
+"""
+
+from __future__ import annotations
+
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cm3d_pipeline.errors import Cm3dError, DatasetError
+from cm3d_pipeline.importers.nusc_sample import import_nusc_sample
+from cm3d_pipeline.sensors import SceneLog
+from tests.importers.roundtrip import agreement, boxes_in_lidar, pinhole, point_counts, project_through_log
+
+PKL = "n015-2018-07-24-11-22-45+0800.pkl"
+RELEVANT_ATTRIBUTES = {
+    "car": {"vehicle.moving", "vehicle.parked", "vehicle.stopped"}, "truck": {"vehicle.moving", "vehicle.parked", "vehicle.stopped"},
+    "bus": {"vehicle.moving", "vehicle.parked", "vehicle.stopped"}, "trailer": {"vehicle.moving", "vehicle.parked", "vehicle.stopped"},
+    "construction_vehicle": {"vehicle.moving", "vehicle.parked", "vehicle.stopped"},
+    "pedestrian": {"pedestrian.moving", "pedestrian.standing", "pedestrian.sitting_lying_down"},
+    "bicycle": {"cycle.with_rider", "cycle.without_rider"}, "motorcycle": {"cycle.with_rider", "cycle.without_rider"},
+    "traffic_cone": {""}, "barrier": {""},
+}
+
+
+@pytest.fixture(scope="module")
+def sample_info(nusc_sample_dir: Path) -> dict:
+    with open(nusc_sample_dir / PKL, "rb") as f:
+        return pickle.load(f)["data_list"][0]
+
+
+@pytest.fixture(scope="module")
+def imported(nusc_sample_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("nusc_sample")
+    (result,) = import_nusc_sample(nusc_sample_dir, out, scene_name="scene-0061")
+    assert result.path == out / "scene-0061.mcap"
+    assert (result.keyframes, result.sweeps, result.images, result.boxes) == (1, 1, 6, 68)
+    assert result.dropped == {"label -1": 1}  # the 69th box has no detection class
+    return result.path
+
+
+def test_points_in_boxes_match_num_lidar_pts(imported: Path, sample_info: dict) -> None:
+    with SceneLog(imported) as log:
+        frame = log.keyframe(0)
+    kept = [inst for inst in sample_info["instances"] if inst["bbox_label_3d"] >= 0]
+    expected = np.array([inst["num_lidar_pts"] for inst in kept])
+    np.testing.assert_array_equal(frame.annotations.column("num_points").to_numpy(), expected)
+    fraction, worst, index = agreement(point_counts(frame, upright_in="global"), expected)
+    print(f"nusc-sample: {fraction:.1%} of {len(expected)} boxes within 2 points, worst diff {worst} (box {index})")
+    assert fraction >= 0.95 and abs(worst) <= 2
+
+
+def test_boxes_and_velocities_round_trip_to_the_pickle(imported: Path, sample_info: dict) -> None:
+    with SceneLog(imported) as log:
+        frame = log.keyframe(0)
+    kept = [inst for inst in sample_info["instances"] if inst["bbox_label_3d"] >= 0]
+    bbox = np.array([inst["bbox_3d"] for inst in kept])
+    centre, lwh, yaw = boxes_in_lidar(frame)
+    np.testing.assert_allclose(centre, bbox[:, :3], atol=1e-6)
+    np.testing.assert_allclose(lwh, bbox[:, 3:6], atol=1e-6)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (yaw - bbox[:, 6]))), 0.0, atol=1e-6)
+    T = np.linalg.inv(frame.sweep.T_global_from_ego @ frame.T_ego_from_lidar)
+    ann = frame.annotations.to_pydict()
+    v_lidar = np.c_[ann["vx"], ann["vy"], np.zeros(len(kept))] @ T[:3, :3].T
+    v_pkl = np.array([inst["velocity"] for inst in kept], dtype=np.float64)
+    ok = np.isfinite(v_pkl).all(1)
+    np.testing.assert_allclose(v_lidar[ok, :2], v_pkl[ok], atol=1e-6)
+    classes = {"car": 0, "truck": 1, "trailer": 2, "bus": 3, "construction_vehicle": 4, "bicycle": 5,
+               "motorcycle": 6, "pedestrian": 7, "traffic_cone": 8, "barrier": 9}
+    assert [classes[c] for c in ann["class"]] == [inst["bbox_label_3d"] for inst in kept]
+
+
+def test_attributes_are_valid_and_mostly_from_camera_instances(imported: Path) -> None:
+    with SceneLog(imported) as log:
+        ann = log.keyframe(0).annotations.to_pydict()
+    for cls, attr in zip(ann["class"], ann["attribute"]):
+        assert attr in RELEVANT_ATTRIBUTES[cls], (cls, attr)
+    # Box 0 is a pedestrian whose CAM_FRONT instance has attr_label 3 (pedestrian.standing),
+    # box 1 one with attr_label 2 (pedestrian.moving, velocity 1.26 m/s).
+    assert ann["attribute"][:2] == ["pedestrian.standing", "pedestrian.moving"]
+
+
+def test_cameras_reproduce_the_pickle_calibration(imported: Path, sample_info: dict) -> None:
+    with SceneLog(imported) as log:
+        frame = log.keyframe(0)
+        assert sorted(frame.images) == sorted(sample_info["images"])
+        assert log.decode_image(frame.images["CAM_BACK"]).shape == (900, 1600, 3)
+    kept = [inst for inst in sample_info["instances"] if inst["bbox_label_3d"] >= 0]
+    centres = np.array([inst["bbox_3d"][:3] for inst in kept])
+    for cam, image in sample_info["images"].items():
+        np.testing.assert_allclose(frame.cameras[cam].K, np.asarray(image["cam2img"]), atol=1e-9)
+        assert frame.ref.camera_timestamps_ns[cam] == round(image["timestamp"] * 1e6) * 1000
+        lidar2cam = np.asarray(image["lidar2cam"], dtype=np.float64)
+        via_pkl = pinhole(np.asarray(image["cam2img"]), centres @ lidar2cam[:3, :3].T + lidar2cam[:3, 3])
+        via_log = project_through_log(frame, cam, centres)
+        front = via_pkl[:, 2] > 1.0
+        assert front.any()
+        np.testing.assert_allclose(via_log[front], via_pkl[front], atol=1e-3)  # pixels and depth
+
+
+def test_default_scene_name_is_the_pickle_stem(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    (result,) = import_nusc_sample(nusc_sample_dir / PKL, tmp_path)
+    assert result.scene == "n015-2018-07-24-11-22-45_0800"  # the log name, '+' made partition-key safe
+    with SceneLog(result.path) as log:
+        assert log.info.dataset == "nuscenes-sample" and log.info.keyframes[0].token == "ca9a282c9e77460f8360f564131a8af5"
+    with pytest.raises(Cm3dError, match="already exists"):
+        import_nusc_sample(nusc_sample_dir, tmp_path)
+    import_nusc_sample(nusc_sample_dir, tmp_path, overwrite=True)
+
+
+def _copy_without(src: Path, dst: Path, missing: str) -> Path:
+    dst.mkdir()
+    for path in src.iterdir():
+        if missing not in path.name:
+            (dst / path.name).symlink_to(path)
+    return dst
+
+
+def test_missing_pickle_or_lidar_file_fails_without_output(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    no_pkl = _copy_without(nusc_sample_dir, tmp_path / "no_pkl", ".pkl")
+    with pytest.raises(DatasetError, match="no_pkl: expected exactly one info .pkl"):
+        import_nusc_sample(no_pkl, out)
+    no_lidar = _copy_without(nusc_sample_dir, tmp_path / "no_lidar", "LIDAR_TOP")
+    with pytest.raises(DatasetError, match=r"LIDAR_TOP__1532402927647951\.pcd\.bin: file listed in .*\.pkl is missing"):
+        import_nusc_sample(no_lidar, out)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_truncated_lidar_file_fails_without_partial_log(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    src = _copy_without(nusc_sample_dir, tmp_path / "src", "LIDAR_TOP")
+    name = next(p.name for p in nusc_sample_dir.iterdir() if "LIDAR_TOP" in p.name)
+    shutil.copyfile(nusc_sample_dir / name, src / name)
+    with open(src / name, "r+b") as f:
+        f.truncate(1234)
+    out = tmp_path / "out"
+    with pytest.raises(DatasetError, match="not a whole number of 5-float32 points"):
+        import_nusc_sample(src, out)
+    assert list(out.iterdir()) == []  # neither the .mcap nor the hidden .partial remains
+
+
+def test_lidar_sweeps_of_the_pickle_are_kept_with_their_own_poses(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    src = _copy_without(nusc_sample_dir, tmp_path / "src", ".pkl")
+    with open(nusc_sample_dir / PKL, "rb") as f:
+        info = pickle.load(f)
+    sample = info["data_list"][0]
+    sweep_file = "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927597951.pcd.bin"
+    (src / "sweeps" / "LIDAR_TOP").mkdir(parents=True)
+    shutil.copyfile(nusc_sample_dir / sample["lidar_points"]["lidar_path"], src / "sweeps" / "LIDAR_TOP" / sweep_file)
+    ego2global = np.array(sample["ego2global"])
+    ego2global[0, 3] -= 0.5
+    sample["lidar_sweeps"] = [{"timestamp": sample["timestamp"] - 0.05, "ego2global": ego2global.tolist(),
+                               "lidar_points": {"lidar_path": f"sweeps/LIDAR_TOP/{sweep_file}",
+                                                "lidar2ego": sample["lidar_points"]["lidar2ego"]}}]
+    with open(src / "info.pkl", "wb") as f:
+        pickle.dump(info, f)
+    (result,) = import_nusc_sample(src, tmp_path / "out", scene_name="scene-0061")
+    assert (result.keyframes, result.sweeps) == (1, 2)
+    with SceneLog(result.path) as log:
+        now, before = log.sweeps(0, 2, "past")
+    assert now.timestamp_ns - before.timestamp_ns == 50_000_000
+    np.testing.assert_allclose(now.T_global_from_ego[0, 3] - before.T_global_from_ego[0, 3], 0.5, atol=1e-6)

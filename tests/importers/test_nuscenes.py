@@ -1,0 +1,127 @@
+"""`cm3d import nuscenes` through the real nuscenes-devkit, on a tiny dataroot the test writes."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cm3d_pipeline.errors import DatasetError, MissingExtraError
+from cm3d_pipeline.geometry import invert_transform, transform_points
+from cm3d_pipeline.importers.nuscenes import import_nuscenes
+from cm3d_pipeline.sensors import SceneLog
+from tests.importers import tiny_nuscenes as tn
+from tests.importers.roundtrip import pinhole, point_counts, project_through_log
+
+pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit is not installed")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tn.TinyNuScenes:
+    return tn.write_tiny_nuscenes(tmp_path_factory.mktemp("tiny_nuscenes"))
+
+
+@pytest.fixture(scope="module")
+def imported(tiny: tn.TinyNuScenes, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = tmp_path_factory.mktemp("tiny_nuscenes_logs")
+    results = import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
+    assert [r.scene for r in results] == ["scene-0001", "scene-0002"]
+    assert [(r.keyframes, r.sweeps, r.images, r.boxes) for r in results] == [(3, 21, 18, 6), (2, 11, 12, 0)]
+    assert results[0].dropped == {"animal": 1}
+    return {r.scene: r.path for r in results}
+
+
+def test_keyframes_are_samples_and_all_sweeps_are_kept(imported: dict[str, Path], tiny: tn.TinyNuScenes) -> None:
+    with SceneLog(imported["scene-0001"]) as log:
+        assert log.info.dataset == "nuscenes" and log.info.description.startswith("tiny scene-0001 (nuScenes v1.0-mini at")
+        assert [kf.token for kf in log.info.keyframes] == tiny.sample_tokens["scene-0001"]
+        assert list(log.info.sweep_timestamps_ns) == tiny.lidar_times_ns["scene-0001"]
+        assert [kf.lidar_timestamp_ns for kf in log.info.keyframes] == tiny.lidar_times_ns["scene-0001"][::10]
+        np.testing.assert_allclose(log.T_ego_from_lidar, tn.T_EGO_FROM_LIDAR, atol=1e-12)
+        sweeps = log.sweeps(2, 21, "past")
+    assert len(sweeps) == 21
+    for sweep in sweeps:  # each sweep keeps the ego pose at its own timestamp
+        np.testing.assert_allclose(sweep.T_global_from_ego, tiny.ego_poses[sweep.timestamp_ns], atol=1e-9)
+    with SceneLog(imported["scene-0002"]) as log:
+        assert list(log.info.sweep_timestamps_ns) == tiny.lidar_times_ns["scene-0002"]
+
+
+def test_boxes_hold_their_points_with_devkit_velocities(imported: dict[str, Path]) -> None:
+    with SceneLog(imported["scene-0001"]) as log:
+        for index in range(3):
+            frame = log.keyframe(index)
+            ann = frame.annotations.to_pydict()
+            assert ann["class"] == ["car", "pedestrian"]
+            assert ann["track_id"] == ["inst-car", "inst-ped"]
+            assert ann["num_points"] == [tn.POINTS_PER_BOX["car"], tn.POINTS_PER_BOX["ped"]]
+            np.testing.assert_array_equal(point_counts(frame, upright_in="global"), ann["num_points"])
+            np.testing.assert_allclose(ann["length"], [4.5, 0.7])  # nuScenes size is [w, l, h]
+            np.testing.assert_allclose(ann["width"], [1.9, 0.6])
+            np.testing.assert_allclose(ann["yaw"], [0.0, 1.0], atol=1e-12)
+            np.testing.assert_allclose(ann["vx"], [tn.CAR_SPEED, 0.0], atol=1e-9)
+            np.testing.assert_allclose(ann["vy"], [0.0, 0.0], atol=1e-9)
+            assert ann["attribute"] == ["vehicle.moving", "pedestrian.standing"]
+
+
+def test_cameras_project_like_the_dataset_calibration(imported: dict[str, Path], tiny: tn.TinyNuScenes) -> None:
+    with SceneLog(imported["scene-0001"]) as log:
+        frame = log.keyframe(1)
+        assert log.info.cameras == tuple(sorted(tn.CAMERAS))
+        car_global = np.array([tn.boxes_at(frame.timestamp_ns // 1000)["car"][0]])
+        T_lidar_from_global = invert_transform(tiny.ego_poses[frame.timestamp_ns] @ tn.T_EGO_FROM_LIDAR)
+        car_lidar = transform_points(T_lidar_from_global, car_global)
+        for i, cam in enumerate(tn.CAMERAS):
+            t_cam = frame.ref.camera_timestamps_ns[cam]
+            assert log.decode_image(frame.images[cam]).shape == (tn.IMAGE_H, tn.IMAGE_W, 3)
+            T_cam_from_global = invert_transform(tiny.ego_poses[t_cam] @ tn.camera_extrinsic(i))
+            expected = pinhole(np.array(tn.K), transform_points(T_cam_from_global, car_global))
+            np.testing.assert_allclose(project_through_log(frame, cam, car_lidar), expected, atol=1e-6)
+
+
+def test_lanes_from_the_map_expansion(imported: dict[str, Path]) -> None:
+    with SceneLog(imported["scene-0001"]) as log:
+        lanes = {lane.lane_id: lane for lane in log.lanes}
+    assert {k: v.kind for k, v in lanes.items()} == {"lane-1": "lane", "conn-1": "lane_connector"}  # lane-far cropped
+    lane, conn = lanes["lane-1"].points_xyz, lanes["conn-1"].points_xyz
+    np.testing.assert_allclose(lane[0, :2], tn.LANE_START[:2], atol=1e-9)
+    assert np.linalg.norm(lane[-1, :2] - lane[0, :2]) == pytest.approx(tn.LANE_LENGTH, abs=1e-6)
+    np.testing.assert_allclose(conn[0], lane[-1], atol=1e-6)  # ordered along travel, connected
+    steps = np.linalg.norm(np.diff(lane[:, :2], axis=0), axis=1)
+    assert steps.min() > 0.1 and steps.max() <= 0.5 + 1e-9
+    end_dir = conn[-1, :2] - conn[-2, :2]
+    assert np.arctan2(end_dir[1], end_dir[0]) == pytest.approx(tn.EGO_YAW + np.pi / 2, abs=0.05)  # left turn
+    with SceneLog(imported["scene-0002"]) as log:
+        assert not log.info.has_map  # 300 m further on: no lane within the margin
+
+
+def test_scene_selection_and_no_map(tiny: tn.TinyNuScenes, tmp_path: Path) -> None:
+    (result,) = import_nuscenes(tiny.dataroot, tmp_path, version=tn.VERSION, scenes=["scene-0002"], with_map=False)
+    assert result.scene == "scene-0002" and [p.name for p in tmp_path.iterdir()] == ["scene-0002.mcap"]
+    with SceneLog(result.path) as log:
+        assert log.info.has_annotations and not log.info.has_map
+        assert log.keyframe(1).annotations.num_rows == 0
+    with pytest.raises(DatasetError, match=r"scene\.json: no scenes named \['scene-9999'\]"):
+        import_nuscenes(tiny.dataroot, tmp_path, version=tn.VERSION, scenes=["scene-9999"])
+
+
+def test_missing_table_or_lidar_file_fails_without_output(tmp_path: Path) -> None:
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
+    out = tmp_path / "out"
+    lidar = tiny.lidar_files[3]
+    lidar.unlink()
+    with pytest.raises(DatasetError, match=rf"{lidar.name}: file listed in .*sample_data\.json is missing"):
+        import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
+    (tiny.dataroot / tn.VERSION / "sample_annotation.json").unlink()
+    with pytest.raises(DatasetError, match=r"sample_annotation\.json: required nuScenes table is missing"):
+        import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
+    with pytest.raises(DatasetError, match="no such nuScenes table folder"):
+        import_nuscenes(tiny.dataroot, out, version="v1.0-trainval")
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_missing_devkit_names_the_extra(tiny: tn.TinyNuScenes, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "nuscenes.nuscenes", None)  # as if the package were not installed
+    with pytest.raises(MissingExtraError, match=r"cm3d\[nuscenes\]"):
+        import_nuscenes(tiny.dataroot, tmp_path, version=tn.VERSION)
