@@ -1,0 +1,63 @@
+"""Arrow schemas of the 2D stage outputs and run-length encoding of masks.
+
+camera_detections: one row per 2D box; camera_masks: the same rows plus the instance mask,
+run-length encoded (column-major runs starting with background, as COCO's uncompressed RLE)
+at the image size stored in the row. Pixel boxes are [x1, y1, x2, y2] in the stored image's
+pixels (x right, y down), for the image size in `image_width`/`image_height`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+from numpy.typing import NDArray
+
+DETECTION_FIELDS = [
+    ("scene", pa.string()),
+    ("frame", pa.int32()),
+    ("camera", pa.string()),
+    ("image_width", pa.int32()),
+    ("image_height", pa.int32()),
+    ("x1", pa.float64()),
+    ("y1", pa.float64()),
+    ("x2", pa.float64()),
+    ("y2", pa.float64()),
+    ("class", pa.string()),  # one of the 10 classes
+    ("score", pa.float64()),  # the detector's raw float score
+    ("prompt", pa.string()),  # the prompt phrase or source label that produced the box
+    ("source", pa.string()),  # backend name, e.g. "coco-ssd", "oracle"
+]
+DETECTION_SCHEMA = pa.schema(DETECTION_FIELDS)
+MASK_SCHEMA = pa.schema(DETECTION_FIELDS + [("segmenter", pa.string()), ("mask_rle", pa.list_(pa.int32())), ("mask_area", pa.int64())])
+
+
+def encode_rle(mask: NDArray) -> NDArray:
+    """Uncompressed RLE of a boolean (H, W) mask: run lengths in column-major order, first run = background.
+
+    Returns:
+        int32 array of run lengths summing to H * W.
+    """
+    flat = np.asarray(mask, dtype=bool).reshape(-1, order="F")
+    if flat.size == 0:
+        return np.zeros(1, dtype=np.int32)
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    runs = np.diff(bounds)
+    if flat[0]:
+        runs = np.concatenate([[0], runs])
+    return runs.astype(np.int32)
+
+
+def decode_rle(runs: NDArray, height: int, width: int) -> NDArray:
+    """Inverse of encode_rle: a boolean (height, width) mask.
+
+    Raises:
+        ValueError: the runs do not sum to height * width.
+    """
+    runs = np.asarray(runs, dtype=np.int64)
+    if runs.sum() != height * width:
+        raise ValueError(f"RLE runs sum to {int(runs.sum())}, expected {height} x {width} = {height * width}")
+    values = np.zeros(len(runs), dtype=bool)
+    values[1::2] = True
+    flat = np.repeat(values, runs)
+    return flat.reshape((height, width), order="F")
