@@ -33,11 +33,16 @@ def run_scenes(
     log_dir: str | Path,
     label_root: str | Path,
     scenes: list[str] | None = None,
+    *,
+    log_level: str = "INFO",
 ) -> list[SceneRunResult]:
     """Materialize every stage for the given scenes (default: all logs in `log_dir`).
 
     Raises:
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
+
+    Args:
+        log_level: level of Dagster's console logger for these runs ("DEBUG" shows every event).
     """
     import time
 
@@ -52,16 +57,17 @@ def run_scenes(
             counts[scene] = log.num_keyframes
     register_scene_partitions(instance, counts)
     resources = d.build_resources(log_dir=str(log_dir), label_root=str(label_root))
+    quiet = {"loggers": {"console": {"config": {"log_level": log_level}}}}
     results = []
     for scene in chosen:
         start = time.perf_counter()
         logger.info("scene %s: %d keyframes", scene, counts[scene])
         runs = [
-            dg.materialize(d.SCENE_ASSETS, instance=instance, resources=resources, partition_key=scene),
+            dg.materialize(d.SCENE_ASSETS, instance=instance, resources=resources, partition_key=scene, run_config=quiet),
             dg.materialize(d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.FRAME_ASSETS, instance=instance, resources=resources,
-                           tags=scene_frame_range_tags(scene, counts[scene])),
+                           tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet),
             dg.materialize(d.ROLLUP_ASSETS + d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.ROLLUP_ASSETS, instance=instance,
-                           resources=resources, partition_key=scene),
+                           resources=resources, partition_key=scene, run_config=quiet),
         ]
         results.append(SceneRunResult(scene, counts[scene], tuple(r.run_id for r in runs), time.perf_counter() - start))
     return results

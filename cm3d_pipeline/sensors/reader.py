@@ -162,6 +162,8 @@ class SceneLog:
                 raise SensorLogError(self.path, "calibration has no valid K or image size", topic=topics.camera_info_topic(cam), timestamp_ns=start)
             self.cameras[cam] = CameraInfo(name=cam, width=int(msg.width), height=int(msg.height), K=K.reshape(3, 3),
                                            T_ego_from_camera=extrinsics[cam], distortion_model=msg.distortion_model, D=tuple(msg.D))
+        if self.info.has_map and not lanes:
+            raise SensorLogError(self.path, "the metadata says the log has a map but no lanes are at the scene start", topic=topics.LANES, timestamp_ns=start)
         self._lanes = lanes
 
     def _parse_lanes(self, msg: Any) -> list[Lane]:
@@ -336,18 +338,25 @@ class SceneLog:
         if missing or stride <= 0 or len(data) % stride:
             raise SensorLogError(self.path, f"malformed point cloud (missing fields {missing}, stride {stride}, {len(data)} bytes)",
                                  topic=topics.LIDAR, timestamp_ns=t)
-        raw = np.frombuffer(data, dtype=np.uint8).reshape(-1, stride)
+        n = len(data) // stride
+        floats = np.frombuffer(data, dtype="<f4") if stride % 4 == 0 and all(o % 4 == 0 for o in offsets.values()) else None
+        if floats is not None:  # the common layout: 4-byte aligned float32 fields
+            table = floats.reshape(n, stride // 4)
+            points = table[:, [offsets[c] // 4 for c in ("x", "y", "z", "intensity")]].astype(np.float32)
+            ring = table[:, offsets["ring"] // 4].astype(np.float32) if "ring" in offsets else None
+        else:
+            raw = np.frombuffer(data, dtype=np.uint8).reshape(n, stride)
 
-        def column(name: str) -> NDArray:
-            off = offsets[name]
-            return raw[:, off:off + 4].copy().view(np.float32).reshape(-1)
+            def column(name: str) -> NDArray:
+                off = offsets[name]
+                return raw[:, off:off + 4].copy().view("<f4").reshape(-1)
 
-        points = np.stack([column(n) for n in ("x", "y", "z", "intensity")], axis=1)
+            points = np.stack([column(c) for c in ("x", "y", "z", "intensity")], axis=1).astype(np.float32)
+            ring = column("ring").astype(np.float32) if "ring" in offsets else None
         bad = ~np.isfinite(points).all(axis=1)
         if bad.any():
             raise SensorLogError(self.path, f"{int(bad.sum())} of {len(points)} points are NaN or infinite (first at index {int(np.argmax(bad))})",
                                  topic=topics.LIDAR, timestamp_ns=t)
-        ring = column("ring") if "ring" in offsets else None
         return points, ring
 
     def _parse_annotations(self, msg: Any, index: int, t: int) -> pa.Table:

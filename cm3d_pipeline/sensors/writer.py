@@ -102,7 +102,8 @@ class SceneLogWriter:
         )
         self._channels: dict[str, object] = {}
         self._static_written = False
-        self._pose_times: set[int] = set()
+        self._poses: dict[int, NDArray] = {}
+        self._start_ns: int | None = None
         self._sweep_times: list[int] = []
         self._camera_times: dict[str, set[int]] = {name: set() for name in self.cameras}
         self._annotation_times: set[int] = set()
@@ -125,6 +126,7 @@ class SceneLogWriter:
         if self._static_written:
             return
         self._static_written = True
+        self._start_ns = int(timestamp_ns)
         tf = fc.FrameTransformChannel
         self._log(topics.TF, tf, _transform_msg(timestamp_ns, topics.EGO_FRAME, topics.LIDAR_NAME,
                                                 self.T_ego_from_lidar), timestamp_ns)
@@ -145,19 +147,26 @@ class SceneLogWriter:
         self._log(topics.camera_info_topic(camera), fc.CameraCalibrationChannel, info, timestamp_ns)
 
     def _write_pose(self, timestamp_ns: int, T_global_from_ego: NDArray) -> None:
-        if timestamp_ns in self._pose_times:
-            return
         T = np.asarray(T_global_from_ego, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise Cm3dError(f"scene {self.scene_name}: ego pose at {timestamp_ns} ns is not a finite 4x4")
-        self._pose_times.add(timestamp_ns)
+        if timestamp_ns in self._poses:
+            if not np.allclose(self._poses[timestamp_ns], T, atol=1e-9):
+                raise Cm3dError(f"scene {self.scene_name}: two different ego poses given for {timestamp_ns} ns")
+            return
+        self._poses[timestamp_ns] = T
         self._log(topics.TF, fc.FrameTransformChannel,
                   _transform_msg(timestamp_ns, topics.MAP_FRAME, topics.EGO_FRAME, T), timestamp_ns)
 
     # -- public API ---------------------------------------------------------------------------
     def write_map(self, lanes: Sequence[Lane], timestamp_ns: int) -> None:
-        """Write lane centrelines (global frame, ordered along travel) as one SceneUpdate."""
+        """Write lane centrelines (global frame, ordered along travel) as one SceneUpdate.
+
+        The map is static: it is logged at the scene's first timestamp (where the reader looks
+        for it) even when called after other messages; `timestamp_ns` is used when it is first.
+        """
         self._ensure_static(timestamp_ns)
+        timestamp_ns = self._start_ns if self._start_ns is not None else timestamp_ns
         entities = []
         for lane in lanes:
             pts = np.asarray(lane.points_xyz, dtype=np.float64)
