@@ -117,3 +117,19 @@ def test_frames_sensor_requests_the_whole_scene(logs: Path, tmp_path: Path, inst
     assert ranges == [("000|tiny-a", "002|tiny-a"), ("000|tiny-b", "001|tiny-b")]
     again = sensor(dg.build_sensor_context(instance=instance, cursor=result.cursor))
     assert not again.run_requests
+
+
+def test_rollup_sensor_requests_the_scene_of_a_finished_frames_run(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
+    from assets.partitions import scene_frame_range_tags
+
+    register_scene_partitions(instance, {"tiny-a": 3})
+    resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))
+    dg.materialize(d.SCENE_ASSETS, instance=instance, partition_key="tiny-a", resources=resources)
+    frames = dg.materialize(d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.FRAME_ASSETS, instance=instance, resources=resources,
+                            tags=scene_frame_range_tags("tiny-a", 3))
+    event = next(e.dagster_event for e in instance.all_logs(frames.run_id)
+                 if e.dagster_event is not None and e.dagster_event.event_type_value == "PIPELINE_SUCCESS")
+    ctx = dg.build_run_status_sensor_context(sensor_name="scene_rollup_sensor", dagster_event=event, dagster_instance=instance,
+                                             dagster_run=instance.get_run_by_id(frames.run_id))
+    request = d.defs.get_sensor_def("scene_rollup_sensor")(ctx)
+    assert request.partition_key == "tiny-a" and frames.run_id in request.run_key
