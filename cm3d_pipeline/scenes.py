@@ -84,6 +84,7 @@ def build_manifest(log: SceneLog) -> dict:
         "frames": [frame_key(kf.index) for kf in info.keyframes],
         "keyframe_tokens": [kf.token for kf in info.keyframes],
         "keyframe_timestamps_ns": [kf.lidar_timestamp_ns for kf in info.keyframes],
+        "keyframe_ego_translation": [list(kf.ego_pose[:3]) if kf.ego_pose else None for kf in info.keyframes],
         "cameras": list(info.cameras),
         "images_per_camera": images_per_camera,
         "start_ns": start,

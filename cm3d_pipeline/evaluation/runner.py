@@ -20,7 +20,7 @@ from cm3d_pipeline.evaluation.config import NUSCENES_DETECTION, DetectionConfig,
 from cm3d_pipeline.evaluation.errors import EvaluationConfigError
 from cm3d_pipeline.evaluation.filters import FilterCounts, align_samples, check_box_limit, filter_boxes
 from cm3d_pipeline.evaluation.loaders import LoadedBoxes, load_ground_truth, load_predictions
-from cm3d_pipeline.evaluation.metrics import DetectionMetrics
+from cm3d_pipeline.evaluation.metrics import DetectionMetrics, MetricCurve
 from cm3d_pipeline.evaluation.nuscenes import evaluate_class_agnostic, evaluate_detection
 from cm3d_pipeline.evaluation.waymo import WaymoMetrics, evaluate_waymo
 
@@ -43,6 +43,8 @@ class EvaluationReport:
         pred_counts: Predicted boxes left after each filter.
         config: The settings used, JSON-friendly.
         max_range: The extra range cap in metres, or None.
+        curves: (class, threshold) -> MetricCurve for the distance protocols (PR plots), else None;
+            not part of `to_dict`.
     """
 
     protocol: str
@@ -53,6 +55,7 @@ class EvaluationReport:
     pred_counts: FilterCounts
     config: dict[str, object] = field(default_factory=dict)
     max_range: float | None = None
+    curves: Mapping[tuple[str, float], MetricCurve] | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, object]:
         """The `cm3d eval` output document."""
@@ -113,14 +116,15 @@ def evaluate(
     gt_boxes, gt_counts = filter_boxes(gt_boxes, gt.ego_positions, config.class_range, **filt)
     pred_boxes, pred_counts = filter_boxes(pred_boxes, gt.ego_positions, config.class_range, **filt)
     metrics: DetectionMetrics | WaymoMetrics
+    curves = None
     if isinstance(config, WaymoConfig):
         metrics = evaluate_waymo(gt_boxes, pred_boxes, config)
     elif protocol == "class-agnostic":
-        metrics = evaluate_class_agnostic(gt_boxes, pred_boxes, config)[0]
+        metrics, curves = evaluate_class_agnostic(gt_boxes, pred_boxes, config)
     else:
-        metrics = evaluate_detection(gt_boxes, pred_boxes, config)[0]
+        metrics, curves = evaluate_detection(gt_boxes, pred_boxes, config)
     return EvaluationReport(
-        protocol, metrics, len(gt_boxes.sample_tokens), missing, gt_counts, pred_counts, config.to_dict(), max_range
+        protocol, metrics, len(gt_boxes.sample_tokens), missing, gt_counts, pred_counts, config.to_dict(), max_range, curves
     )
 
 

@@ -102,7 +102,8 @@ class SceneLog:
             cameras = tuple(json.loads(scene["cameras"]))
             keyframes = tuple(
                 KeyframeRef(index=i, token=kf["token"], lidar_timestamp_ns=int(kf["lidar"]),
-                            camera_timestamps_ns={c: (None if t is None else int(t)) for c, t in kf["cameras"].items()})
+                            camera_timestamps_ns={c: (None if t is None else int(t)) for c, t in kf["cameras"].items()},
+                            ego_pose=tuple(float(v) for v in kf["ego"]) if kf.get("ego") is not None else None)
                 for i, kf in enumerate(json.loads(metadata[topics.KEYFRAMES_METADATA]["keyframes"]))
             )
             sweeps = tuple(int(t) for t in json.loads(metadata[topics.SWEEPS_METADATA]["timestamps_ns"]))

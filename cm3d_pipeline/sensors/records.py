@@ -81,12 +81,15 @@ class KeyframeRef:
     """Where a keyframe's data lies in the log: the LiDAR time and each camera's time.
 
     A camera's timestamp is None when that camera has no image at this keyframe.
+    `ego_pose` is the ego pose at the LiDAR time as [x, y, z, qw, qx, qy, qz] (global frame),
+    copied from the metadata so that it needs no chunk read; None in logs that lack it.
     """
 
     index: int
     token: str
     lidar_timestamp_ns: int
     camera_timestamps_ns: dict[str, int | None]
+    ego_pose: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)

@@ -314,6 +314,9 @@ class SceneLogWriter:
             return self.path
         self._check_complete()
         self._keyframes.sort(key=lambda kf: kf["lidar"])
+        for kf in self._keyframes:  # the ego pose at each keyframe, so readers need no chunk for it
+            T = self._poses[kf["lidar"]]
+            kf["ego"] = [float(v) for v in T[:3, 3]] + [float(v) for v in matrix_to_quat(T[:3, :3])]
         self._writer.write_metadata(topics.SCENE_METADATA, {
             "name": self.scene_name,
             "dataset": self.dataset,

@@ -29,6 +29,7 @@ def test_round_trip_keyframes_sweeps_and_annotations(tiny: Path) -> None:
         assert kf.sweep.points.shape == (300, 4) and kf.sweep.points.dtype == np.float32
         np.testing.assert_array_equal(kf.sweep.ring, np.arange(300) % 32)
         np.testing.assert_allclose(kf.sweep.T_global_from_ego[:3, 3], [4, 0, 0])
+        np.testing.assert_allclose(kf.ref.ego_pose, [4, 0, 0, 1, 0, 0, 0])
         assert set(kf.images) == {"CAM_FRONT", "CAM_BACK"}
         assert log.decode_image(kf.images["CAM_BACK"]).shape == (90, 160, 3)
         np.testing.assert_allclose(kf.T_global_from_ego_at_camera["CAM_FRONT"][:3, 3], [4, 0, 0])
