@@ -1,0 +1,144 @@
+"""3D labeling assets: sweeps, frame cuboids, cross-camera NMS, LiDAR-only BEV boxes, late fusion.
+
+Per-frame assets (FRAMES partitions; one run per scene covers its frames). Each loads its
+inputs, calls one library function per frame, and attaches counts, heading sources and the
+reasons for empty outputs as metadata. Parameters come from `LabelingRunConfig`: a JSON object
+of dotted overrides of `cm3d_pipeline.labeling.config.LabelingConfig`, e.g.
+'{"lift.compensate_medoid": false}', so every ablation row is a run config.
+"""
+
+import json
+from collections import Counter
+
+import dagster as dg
+import numpy as np
+import pyarrow as pa
+
+from assets._frames import frames_by_scene
+from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME
+from cm3d_pipeline.boxes import empty_boxes
+from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
+from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
+from cm3d_pipeline.labeling.config import LabelingConfig
+from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, load_calibration
+from cm3d_pipeline.labeling.lanes import LaneIndex
+from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame
+from cm3d_pipeline.labeling.nms3d import nms_3d
+from cm3d_pipeline.labeling.priors import load_shape_priors
+from cm3d_pipeline.labeling.records import MASK_SCHEMA
+from resources.sensor_logs import SensorLogStore
+
+GROUP = "labeling_3d"
+_MANIFEST = {"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)}
+
+
+class LabelingRunConfig(dg.Config):
+    """Run config of the 3D stages: dotted overrides of LabelingConfig as a JSON object."""
+
+    overrides_json: str = "{}"
+
+    def labeling(self) -> LabelingConfig:
+        return LabelingConfig().with_overrides(**json.loads(self.overrides_json or "{}"))
+
+
+def _decorate(**ins: dg.AssetIn):
+    return dg.asset(partitions_def=FRAMES, ins={**_MANIFEST, **ins}, code_version="1", group_name=GROUP,
+                    backfill_policy=FRAME_BACKFILL)
+
+
+@_decorate()
+def lidar_sweeps(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
+                 scene_manifest: dict[str, dict]) -> dict[str, np.ndarray]:
+    """Accumulated sweeps per keyframe: (N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s."""
+    cfg = config.labeling().sweeps
+    out: dict[str, np.ndarray] = {}
+    for scene, frames in frames_by_scene(context, scene_manifest).items():
+        with sensor_logs.open(scene) as log:
+            for key, index in frames:
+                sweeps = log.sweeps(index, cfg.effective_num_sweeps, cfg.direction)
+                out[key] = accumulate_sweeps(sweeps, log.T_ego_from_lidar, ego_radius_m=cfg.ego_radius_m)
+    sizes = [len(v) for v in out.values()]
+    context.add_output_metadata({"frames": len(out), "points_mean": float(np.mean(sizes)) if sizes else 0.0,
+                                 "sweeps": cfg.effective_num_sweeps, "direction": cfg.direction, "frame": "keyframe LiDAR"})
+    return out
+
+
+@_decorate(lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
+def frame_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
+                  scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray],
+                  camera_masks: dict[str, pa.Table]) -> dict[str, pa.Table]:
+    """Masks lifted to cuboids per keyframe (BOX_SCHEMA, global frame), lane index built once per scene."""
+    cfg = config.labeling()
+    priors = load_shape_priors(cfg.lift.shape_priors)
+    out: dict[str, pa.Table] = {}
+    reasons: Counter = Counter()
+    sources: Counter = Counter()
+    for scene, frames in frames_by_scene(context, scene_manifest).items():
+        with sensor_logs.open(scene) as log:
+            lanes = LaneIndex.build(log.lanes, cfg.lift.lane_step_m)
+            for key, index in frames:
+                masks = camera_masks.get(key, MASK_SCHEMA.empty_table())
+                points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
+                result = lift_frame(masks, points, FrameGeometry.from_keyframe(log.keyframe(index)), lanes, priors, cfg.lift)
+                out[key] = result.boxes
+                reasons.update(result.reasons)
+                sources.update(result.heading_sources)
+    context.add_output_metadata({
+        "frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
+        "empty_frames": sum(t.num_rows == 0 for t in out.values()),
+        "heading_sources": dg.MetadataValue.json(dict(sources)), "reasons": dg.MetadataValue.json(dict(reasons)),
+        "shape_priors": priors.name, "config": dg.MetadataValue.json(cfg.lift.__dict__ | {"lane_heading_classes": list(cfg.lift.lane_heading_classes)}),
+    })
+    return out
+
+
+@dg.asset(partitions_def=FRAMES, code_version="1", group_name=GROUP, backfill_policy=FRAME_BACKFILL)
+def nms_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, frame_cuboids: dict[str, pa.Table]) -> dict[str, pa.Table]:
+    """Frame cuboids after per-class circle NMS across cameras (pass-through when switched off)."""
+    cfg = config.labeling().nms
+    out = {k: nms_3d(t, cfg.thresholds_m2) if cfg.enabled else t for k, t in frame_cuboids.items()}
+    before, after = sum(t.num_rows for t in frame_cuboids.values()), sum(t.num_rows for t in out.values())
+    context.add_output_metadata({"frames": len(out), "boxes_in": before, "boxes_out": after, "enabled": cfg.enabled})
+    return out
+
+
+@_decorate(lidar_sweeps=dg.AssetIn())
+def bev_boxes(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
+              scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray]) -> dict[str, pa.Table]:
+    """Class-agnostic LiDAR-only boxes per keyframe (BOX_SCHEMA, global frame, class "object")."""
+    cfg = config.labeling().bev
+    out: dict[str, pa.Table] = {}
+    reasons: Counter = Counter()
+    backend = ""
+    for scene, frames in frames_by_scene(context, scene_manifest).items():
+        with sensor_logs.open(scene) as log:
+            for key, index in frames:
+                geo = FrameGeometry.from_keyframe(log.keyframe(index))
+                result = make_bev_boxes(lidar_sweeps.get(key, np.zeros((0, 5), np.float32)), geo.T_global_from_lidar, cfg,
+                                        scene=scene, frame=index, timestamp_ns=geo.timestamp_ns)
+                out[key], backend = result.boxes, result.backend
+                reasons.update([result.reason] if result.reason else [])
+    context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
+                                 "backend": backend or cfg.backend, "reasons": dg.MetadataValue.json(dict(reasons))})
+    return out
+
+
+@dg.asset(partitions_def=FRAMES, code_version="1", group_name=GROUP, backfill_policy=FRAME_BACKFILL)
+def fused_pseudo_labels(context: dg.AssetExecutionContext, config: LabelingRunConfig, nms_cuboids: dict[str, pa.Table],
+                        bev_boxes: dict[str, pa.Table]) -> dict[str, pa.Table]:
+    """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global)."""
+    cfg = config.labeling().fusion
+    calibration = load_calibration(cfg.calibration_path) if cfg.calibration_path else ScoreCalibration()
+    out: dict[str, pa.Table] = {}
+    stats: Counter = Counter()
+    for key, boxes in nms_cuboids.items():
+        result = fuse_boxes(boxes, bev_boxes.get(key, empty_boxes()), calibration, cfg)
+        out[key] = result.boxes
+        stats.update(result.stats)
+    context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
+                                 "fusion": dg.MetadataValue.json(dict(stats)), "enabled": cfg.enabled,
+                                 "calibration": dg.MetadataValue.json(calibration.to_dict())})
+    return out
+
+
+LIFTING_ASSETS = [lidar_sweeps, frame_cuboids, nms_cuboids, bev_boxes, fused_pseudo_labels]

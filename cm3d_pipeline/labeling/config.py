@@ -1,0 +1,305 @@
+"""Parameters and ablation switches of the 3D labeling stages (METHOD.md section 2).
+
+One frozen `LabelingConfig` holds every refinement switch of the paper's ablation (synonym
+prompts, multi-sweep accumulation, mask erosion, medoid compensation, cross-camera NMS, late
+fusion) and the numbers each stage uses, so an ablation row is a configuration, nothing else.
+Configs round-trip through plain dicts (`to_dict` / `from_dict`) for run metadata and JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from cm3d_pipeline.errors import Cm3dError
+
+SweepDirection = Literal["past", "future"]
+PriorTable = Literal["llm", "dataset_mean"]
+BevBackend = Literal["components", "sam"]
+CalibrationMethod = Literal["temperature", "linear"]
+
+LANE_HEADING_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "barrier")
+
+# CenterPoint's circle-NMS radii, squared metres on BEV centre distance (METHOD.md section 2).
+NMS_THRESHOLDS_M2 = {
+    "car": 4.0, "truck": 12.0, "construction_vehicle": 12.0, "bus": 10.0, "trailer": 10.0,
+    "barrier": 1.0, "motorcycle": 0.85, "bicycle": 0.85, "pedestrian": 0.175, "traffic_cone": 0.175,
+}
+
+
+class LabelingConfigError(Cm3dError):
+    """A labeling parameter is out of range; the message names the field and the value."""
+
+    def __init__(self, field_name: str, value: object, problem: str) -> None:
+        self.field_name = field_name
+        self.value = value
+        super().__init__(f"labeling config {field_name}={value!r}: {problem}")
+
+
+def _require(ok: bool, name: str, value: object, problem: str) -> None:
+    if not ok:
+        raise LabelingConfigError(name, value, problem)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """LiDAR accumulation.
+
+    Attributes:
+        accumulate: ablation switch; False uses the keyframe sweep alone.
+        num_sweeps: sweeps including the keyframe's (3, not the usual 10: moving objects smear).
+        direction: "past" (causal, the paper's wording) or "future" (the reference code's choice).
+        ego_radius_m: points with |x| and |y| both below this, in each sweep's sensor frame, are
+            the ego body and are dropped.
+    """
+
+    accumulate: bool = True
+    num_sweeps: int = 3
+    direction: SweepDirection = "past"
+    ego_radius_m: float = 1.5
+
+    def __post_init__(self) -> None:
+        _require(1 <= self.num_sweeps <= 50, "sweeps.num_sweeps", self.num_sweeps, "must be in [1, 50]")
+        _require(self.direction in ("past", "future"), "sweeps.direction", self.direction, "must be 'past' or 'future'")
+        _require(self.ego_radius_m >= 0, "sweeps.ego_radius_m", self.ego_radius_m, "must be >= 0")
+
+    @property
+    def effective_num_sweeps(self) -> int:
+        """Sweeps actually read: 1 when accumulation is switched off."""
+        return self.num_sweeps if self.accumulate else 1
+
+
+@dataclass(frozen=True)
+class LiftConfig:
+    """Mask-to-cuboid lifting (frame_cuboids).
+
+    Attributes:
+        min_depth_m: points must be farther than this in front of a camera.
+        erode_masks: ablation switch; erode each mask with a square kernel before collecting points.
+        erosion_kernel_px, erosion_iterations: the erosion (3x3, once).
+        min_points: masks with fewer points produce no box (reason "too_few_points").
+        medoid_max_points: above this many points the medoid is computed on a deterministic
+            subsample of this size (exact on the subsample).
+        medoid_chunk_rows: rows of the distance matrix held at once (memory ~ rows x N floats).
+        subsample_seed: seed of the deterministic subsample.
+        shape_priors: "llm" (default) or "dataset_mean": which data file gives [w, l, h].
+        lane_heading: switch; False gives every box the fixed heading.
+        lane_heading_classes: classes whose heading comes from the nearest lane.
+        lane_step_m: lane discretisation step.
+        lane_max_distance_m: a lane pose farther than this from the centre is not used (the box
+            gets the fixed heading, source "fixed_far_from_lane"); math.inf uses any lane.
+        fixed_heading_rad: heading of classes without a lane heading (and of fallbacks).
+        compensate_medoid: ablation switch; push the centre away from the ego by
+            d = min(l / (2|cos(theta - alpha)|), w / (2|sin(theta - alpha)|)).
+    """
+
+    min_depth_m: float = 2.3
+    erode_masks: bool = True
+    erosion_kernel_px: int = 3
+    erosion_iterations: int = 1
+    min_points: int = 1
+    medoid_max_points: int = 512
+    medoid_chunk_rows: int = 1024
+    subsample_seed: int = 0
+    shape_priors: PriorTable = "llm"
+    lane_heading: bool = True
+    lane_heading_classes: tuple[str, ...] = LANE_HEADING_CLASSES
+    lane_step_m: float = 0.5
+    lane_max_distance_m: float = 10.0
+    fixed_heading_rad: float = 0.0
+    compensate_medoid: bool = True
+
+    def __post_init__(self) -> None:
+        _require(self.min_depth_m >= 0, "lift.min_depth_m", self.min_depth_m, "must be >= 0")
+        _require(self.erosion_kernel_px >= 1, "lift.erosion_kernel_px", self.erosion_kernel_px, "must be >= 1")
+        _require(self.erosion_iterations >= 0, "lift.erosion_iterations", self.erosion_iterations, "must be >= 0")
+        _require(self.min_points >= 1, "lift.min_points", self.min_points, "must be >= 1")
+        _require(self.medoid_max_points >= 1, "lift.medoid_max_points", self.medoid_max_points, "must be >= 1")
+        _require(self.medoid_chunk_rows >= 1, "lift.medoid_chunk_rows", self.medoid_chunk_rows, "must be >= 1")
+        _require(self.shape_priors in ("llm", "dataset_mean"), "lift.shape_priors", self.shape_priors, "must be 'llm' or 'dataset_mean'")
+        _require(self.lane_step_m > 0, "lift.lane_step_m", self.lane_step_m, "must be > 0")
+        _require(self.lane_max_distance_m > 0, "lift.lane_max_distance_m", self.lane_max_distance_m, "must be > 0")
+        _require(math.isfinite(self.fixed_heading_rad), "lift.fixed_heading_rad", self.fixed_heading_rad, "must be finite")
+
+
+@dataclass(frozen=True)
+class NmsConfig:
+    """Cross-camera circle NMS (nms_cuboids).
+
+    Attributes:
+        enabled: ablation switch; False passes the frame cuboids through.
+        thresholds_m2: per class, suppress a lower-scored box whose BEV centre lies closer than
+            sqrt(threshold) metres; classes missing here are never suppressed.
+    """
+
+    enabled: bool = True
+    thresholds_m2: dict[str, float] = field(default_factory=lambda: dict(NMS_THRESHOLDS_M2))
+
+    def __post_init__(self) -> None:
+        bad = {k: v for k, v in self.thresholds_m2.items() if not v >= 0}
+        _require(not bad, "nms.thresholds_m2", bad, "thresholds must be >= 0 squared metres")
+
+
+@dataclass(frozen=True)
+class BevConfig:
+    """SAM3D-style class-agnostic LiDAR-only boxes (bev_boxes); frame: keyframe LiDAR frame.
+
+    Attributes:
+        range_m: the image covers [-range_m, range_m] in x and y.
+        cell_m: pixel size.
+        ground_bin_m: histogram bin of the modal (ground) height.
+        ground_margin_m: points below mode + margin are ground (painted black).
+        dilation_px: max-pool (dilation) kernel applied once.
+        backend: "components" (offline: connected components of the occupancy image) or "sam"
+            (a point-grid-prompted segmenter passed in by the caller).
+        grid_size: SAM prompt grid (grid_size x grid_size, kept on non-black pixels only).
+        min_predicted_iou, min_stability, mask_nms_iou: SAM mask filters.
+        min_area_m2, max_area_m2, min_aspect, max_aspect, min_height_m: rectangle filters.
+    """
+
+    range_m: float = 30.0
+    cell_m: float = 0.1
+    ground_bin_m: float = 0.01
+    ground_margin_m: float = 0.2
+    dilation_px: int = 3
+    backend: BevBackend = "components"
+    grid_size: int = 32
+    min_predicted_iou: float = 0.88
+    min_stability: float = 0.95
+    mask_nms_iou: float = 0.7
+    min_area_m2: float = 2.0
+    max_area_m2: float = 50.0
+    min_aspect: float = 1.5
+    max_aspect: float = 4.0
+    min_height_m: float = 0.8
+
+    def __post_init__(self) -> None:
+        _require(self.range_m > 0 and self.cell_m > 0, "bev.range_m/cell_m", (self.range_m, self.cell_m), "must be > 0")
+        _require(self.image_size_px <= 8192, "bev.range_m/cell_m", (self.range_m, self.cell_m), "image would exceed 8192 px")
+        _require(self.backend in ("components", "sam"), "bev.backend", self.backend, "must be 'components' or 'sam'")
+        _require(self.dilation_px >= 1, "bev.dilation_px", self.dilation_px, "must be >= 1")
+        _require(self.min_area_m2 <= self.max_area_m2, "bev.min_area_m2", self.min_area_m2, "must be <= max_area_m2")
+        _require(1.0 <= self.min_aspect <= self.max_aspect, "bev.min_aspect", self.min_aspect, "need 1 <= min <= max_aspect")
+
+    @property
+    def image_size_px(self) -> int:
+        """Side of the square BEV image in pixels (600 for 30 m at 0.1 m)."""
+        return int(round(2 * self.range_m / self.cell_m))
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Late fusion of CM3D boxes with LiDAR-only boxes (fused_pseudo_labels).
+
+    Attributes:
+        enabled: ablation switch; False returns the CM3D boxes unchanged.
+        match_iou: Hungarian matching on rotated BEV IoU keeps pairs at or above this.
+        keep_unmatched_lidar: keep LiDAR-only boxes no CM3D box matched (the paper drops them).
+        unmatched_lidar_class: class given to kept unmatched LiDAR-only boxes.
+        calibration_path: JSON file of a fitted ScoreCalibration; "" uses the identity.
+    """
+
+    enabled: bool = True
+    match_iou: float = 0.2
+    keep_unmatched_lidar: bool = False
+    unmatched_lidar_class: str = "car"
+    calibration_path: str = ""
+
+    def __post_init__(self) -> None:
+        _require(0 < self.match_iou <= 1, "fusion.match_iou", self.match_iou, "must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class LabelingConfig:
+    """Every parameter and ablation switch of the 3D stages.
+
+    Attributes:
+        synonym_prompts: ablation switch read by the 2D stage (prompt synonyms); recorded here
+            so one config regenerates a whole ablation row.
+        sweeps, lift, nms, bev, fusion: the stage configs.
+    """
+
+    synonym_prompts: bool = True
+    sweeps: SweepConfig = field(default_factory=SweepConfig)
+    lift: LiftConfig = field(default_factory=LiftConfig)
+    nms: NmsConfig = field(default_factory=NmsConfig)
+    bev: BevConfig = field(default_factory=BevConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-serialisable dict (tuples become lists, inf becomes the string "inf")."""
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "LabelingConfig":
+        """Inverse of to_dict; unknown keys raise LabelingConfigError."""
+        parts = {"sweeps": SweepConfig, "lift": LiftConfig, "nms": NmsConfig, "bev": BevConfig, "fusion": FusionConfig}
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key == "synonym_prompts":
+                kwargs[key] = bool(value)
+            elif key in parts:
+                kwargs[key] = _build(parts[key], key, value)
+            else:
+                raise LabelingConfigError(key, value, "unknown field")
+        return cls(**kwargs)
+
+    def with_overrides(self, **dotted: Any) -> "LabelingConfig":
+        """A copy with fields replaced, e.g. with_overrides(**{"nms.enabled": False})."""
+        data = self.to_dict()
+        for key, value in dotted.items():
+            head, _, tail = key.partition(".")
+            if not tail:
+                data[head] = value
+            elif head in data and isinstance(data[head], dict) and tail in data[head]:
+                data[head][tail] = value
+            else:
+                raise LabelingConfigError(key, value, "unknown field")
+        return LabelingConfig.from_dict(data)
+
+
+def ablation_configs() -> dict[str, LabelingConfig]:
+    """The paper's cumulative ablation rows (baseline, + prompts, ..., + late fusion) as configs."""
+    off = LabelingConfig().with_overrides(**{
+        "synonym_prompts": False, "sweeps.accumulate": False, "lift.erode_masks": False,
+        "lift.compensate_medoid": False, "nms.enabled": False, "fusion.enabled": False,
+    })
+    steps = [("+prompts", "synonym_prompts"), ("+accumulation", "sweeps.accumulate"), ("+erosion", "lift.erode_masks"),
+             ("+compensation", "lift.compensate_medoid"), ("+nms", "nms.enabled"), ("+late_fusion", "fusion.enabled")]
+    rows = {"baseline": off}
+    current = off
+    for name, switch in steps:
+        current = current.with_overrides(**{switch: True})
+        rows[name] = current
+    return rows
+
+
+def _build(cls: type, name: str, value: Any) -> Any:
+    if not isinstance(value, dict):
+        raise LabelingConfigError(name, value, "must be an object")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - names)
+    if unknown:
+        raise LabelingConfigError(f"{name}.{unknown[0]}", value[unknown[0]], "unknown field")
+    kwargs = {k: _unjson(v) for k, v in value.items()}
+    if "lane_heading_classes" in kwargs:
+        kwargs["lane_heading_classes"] = tuple(kwargs["lane_heading_classes"])
+    return cls(**kwargs)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return value
+
+
+def _unjson(value: Any) -> Any:
+    if value in ("inf", "-inf"):
+        return float(value)
+    return value

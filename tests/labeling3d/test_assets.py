@@ -1,0 +1,65 @@
+"""The 3D labeling assets materialize on a synthetic scene with exact masks standing in for the 2D stage."""
+
+
+import json
+import shutil
+from pathlib import Path
+
+import dagster as dg
+import pyarrow as pa
+import pytest
+
+from assets._frames import frames_by_scene
+from assets.lifting import LIFTING_ASSETS
+from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME, register_scene_partitions, scene_frame_range_tags
+from assets.scenes import scene_manifest
+from cm3d_pipeline.labelstore import LabelStore
+from resources import LabelStoreIOManager, SensorLogStore
+from tests.labeling3d._helpers import exact_masks
+
+
+@dg.asset(partitions_def=FRAMES, ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)},
+          backfill_policy=FRAME_BACKFILL)
+def camera_masks(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, scene_manifest: dict) -> dict[str, pa.Table]:
+    """Test stand-in for the 2D stage: exact masks from the synthetic instance images."""
+    out = {}
+    for scene, frames in frames_by_scene(context, scene_manifest).items():
+        with sensor_logs.open(scene) as log:
+            for key, index in frames:
+                out[key] = exact_masks(log, log.keyframe(index))
+    return out
+
+
+def _run(logs: Path, labels: Path, instance: dg.DagsterInstance, overrides: dict) -> dg.ExecuteInProcessResult:
+    resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels))}
+    register_scene_partitions(instance, {"synth-3d": 2})
+    dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-3d")
+    return dg.materialize([scene_manifest, camera_masks, *LIFTING_ASSETS], selection=[camera_masks, *LIFTING_ASSETS],
+                          instance=instance, resources=resources, tags=scene_frame_range_tags("synth-3d", 2),
+                          run_config={"ops": {a.op.name: {"config": {"overrides_json": json.dumps(overrides)}} for a in LIFTING_ASSETS}})
+
+
+def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shutil.copy(synth_log, logs / "synth-3d.mcap")
+    with dg.instance_for_test() as instance:
+        result = _run(logs, tmp_path / "labels", instance, {})
+        assert result.success
+        meta = {m.asset_key.to_user_string(): m.metadata for m in result.asset_materializations_for_node("frame_cuboids")}
+        cub = meta["frame_cuboids"]
+        assert cub["boxes"].value > 10 and "lane" in cub["heading_sources"].data
+        store = LabelStore(tmp_path / "labels")
+        sweeps = store.read("lidar_sweeps", "synth-3d", "001")
+        assert sweeps.shape[1] == 5 and sweeps.shape[0] > 50000
+        fused = store.read("fused_pseudo_labels", "synth-3d", "000")
+        nms = store.read("nms_cuboids", "synth-3d", "000")
+        frame = store.read("frame_cuboids", "synth-3d", "000")
+        assert 0 < nms.num_rows <= frame.num_rows and fused.num_rows == nms.num_rows
+        bev_meta = result.asset_materializations_for_node("bev_boxes")[0].metadata
+        assert bev_meta["backend"].value == "bev_components"
+        # Ablation by configuration alone: NMS off passes every frame cuboid through.
+        off = _run(logs, tmp_path / "labels_off", instance, {"nms.enabled": False, "fusion.enabled": False})
+        assert off.success
+        store_off = LabelStore(tmp_path / "labels_off")
+        assert store_off.read("nms_cuboids", "synth-3d", "000").num_rows == store_off.read("frame_cuboids", "synth-3d", "000").num_rows
