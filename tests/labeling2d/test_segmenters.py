@@ -1,0 +1,86 @@
+"""Masks: RLE round trip, erosion, box and GrabCut segmenters, mask tables, real-image overlap."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from cm3d_pipeline.labeling.detectors import CameraView, Detections, detections_table
+from cm3d_pipeline.labeling.records import MASK_SCHEMA, decode_rle, encode_rle
+from cm3d_pipeline.labeling.segmenters import BoxSegmenter, GrabCutSegmenter, box_masks, erode_masks, masks_table
+from cm3d_pipeline.sensors import SceneLog
+from tests.labeling2d._real import object_pixels, visible_gt
+from tests.tiny_logs import tiny_camera
+
+
+def test_rle_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    for mask in (rng.random((7, 5)) > 0.5, np.ones((3, 4), bool), np.zeros((2, 2), bool)):
+        runs = encode_rle(mask)
+        assert runs.sum() == mask.size
+        np.testing.assert_array_equal(decode_rle(runs, *mask.shape), mask)
+
+
+def test_erosion_3x3_one_iteration() -> None:
+    m = np.zeros((1, 9, 9), bool)
+    m[0, 2:7, 2:7] = True
+    e = erode_masks(m, 1)
+    assert e[0].sum() == 9 and e[0, 3:6, 3:6].all()
+    assert erode_masks(m, 0)[0].sum() == 25 and erode_masks(m, 2)[0].sum() == 1
+    edge = np.ones((1, 4, 4), bool)  # outside the image counts as background
+    assert erode_masks(edge, 1)[0].sum() == 4
+
+
+def test_box_segmenter_and_mask_table() -> None:
+    image = np.zeros((20, 30, 3), np.uint8)
+    boxes = np.array([[2.0, 3.0, 10.0, 8.0]])
+    masks = BoxSegmenter().segment(image, boxes)
+    assert masks.shape == (1, 20, 30) and masks[0].sum() == 8 * 5
+    view = CameraView("s", 3, "CAM_FRONT", image, tiny_camera(), np.eye(4))
+    dets = detections_table([view], [Detections(boxes, ("car",), np.array([0.5]), ("car",))], "test")
+    table = masks_table(dets, list(masks), "box")
+    assert table.schema == MASK_SCHEMA and table.column("mask_area").to_pylist() == [40]
+    row = table.to_pylist()[0]
+    assert (row["frame"], row["camera"], row["class"], row["prompt"], row["segmenter"]) == (3, "CAM_FRONT", "car", "car", "box")
+    np.testing.assert_array_equal(decode_rle(row["mask_rle"], row["image_height"], row["image_width"]), masks[0])
+
+
+def test_grabcut_finds_a_coloured_object_in_its_box() -> None:
+    rng = np.random.default_rng(1)
+    image = rng.integers(90, 140, (120, 160, 3)).astype(np.uint8)
+    image[40:80, 60:110] = (20, 30, 220)  # the object fills half of the box below
+    box = np.array([[45.0, 30.0, 125.0, 90.0]])
+    mask = GrabCutSegmenter(crop_px=128).segment(image, box)[0]
+    truth = np.zeros_like(mask)
+    truth[40:80, 60:110] = True
+    iou = (mask & truth).sum() / (mask | truth).sum()
+    assert iou > 0.8 and not mask[:30].any()
+
+
+def test_grabcut_masks_overlap_the_lidar_points_of_real_objects(nusc_log: Path, nusc_views: dict[str, CameraView]) -> None:
+    with SceneLog(nusc_log) as log:
+        frame = log.keyframe(0)
+    fractions = []
+    for cam in ("CAM_FRONT", "CAM_BACK"):
+        view = nusc_views[cam]
+        boxes, _, tracks = visible_gt(view, ("car", "pedestrian", "truck"))
+        masks = erode_masks(GrabCutSegmenter().segment(view.image, boxes), 1)
+        inside_box = box_masks(boxes, *view.image.shape[:2])
+        for mask, in_box, track in zip(masks, inside_box, tracks):
+            px = object_pixels(frame, view, track)
+            hit = mask[px[:, 1], px[:, 0]]
+            fractions.append(hit.mean())
+            # The mask is informative: object points are denser in it than in the rest of the box.
+            assert hit.sum() / mask.sum() > (~hit).sum() / max(1, (in_box & ~mask).sum())
+    # 2026-12: per object 0.41 (truck), 1.0, 1.0, 0.38, 0.93 (CAM_FRONT), 0.98, 1.0, 0.43, 1.0, 0.70 (CAM_BACK).
+    assert len(fractions) == 10 and min(fractions) > 0.3 and np.mean(fractions) > 0.7
+
+
+def test_a_frame_without_detections_gives_an_empty_mask_table(tmp_path: Path) -> None:
+    from cm3d_pipeline.labeling.segmenters import segment_keyframes
+    from tests.tiny_logs import write_tiny_log
+
+    with SceneLog(write_tiny_log(tmp_path / "t.mcap")) as log:
+        out = segment_keyframes(log, {0: detections_table([], [], "coco-ssd")}, GrabCutSegmenter())
+    assert out[0].num_rows == 0 and out[0].schema == MASK_SCHEMA
