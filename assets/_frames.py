@@ -3,7 +3,9 @@
 from collections import defaultdict
 
 import dagster as dg
+import pyarrow as pa
 
+from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.errors import PartitionError
 from cm3d_pipeline.scenes import frame_index
 from resources.label_store import split_partition_key
@@ -43,3 +45,15 @@ def check_all_frames(asset: str, scene: str, manifest: dict, values: dict[str, o
     missing = [f for f in manifest["frames"] if f not in have]
     if missing:
         raise PartitionError(scene, f"{asset} is not materialized for frames {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+
+
+def scene_boxes(asset: str, scene: str, manifest: dict, values: dict[str, pa.Table]) -> pa.Table:
+    """One scene's per-frame box tables (a fan-in dict of many scenes) concatenated in frame order.
+
+    Raises:
+        PartitionError: a frame the scene has is missing (check_all_frames).
+    """
+    mine = {k: t for k, t in values.items() if split_partition_key(k)[0] == scene}
+    check_all_frames(asset, scene, manifest, mine)
+    tables = [mine[k] for k in sorted(mine)]
+    return pa.concat_tables(tables) if tables else empty_boxes()

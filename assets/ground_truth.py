@@ -5,7 +5,7 @@ from collections import Counter
 import dagster as dg
 import pyarrow as pa
 
-from assets._frames import check_all_frames, frames_by_scene
+from assets._frames import frames_by_scene, scene_boxes
 from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME, SCENES
 from cm3d_pipeline.boxes import empty_boxes
 from resources.sensor_logs import SensorLogStore
@@ -50,10 +50,7 @@ def scene_ground_truth(
     """All ground-truth boxes of each scene in one table, frame order (fan-in of the frames)."""
     out = {}
     for scene, manifest in scene_manifest.items():
-        frames = {k: t for k, t in ground_truth_boxes.items() if k.endswith(f"|{scene}")}
-        check_all_frames("ground_truth_boxes", scene, manifest, frames)
-        tables = [frames[k] for k in sorted(frames)]
-        out[scene] = pa.concat_tables(tables) if tables else empty_boxes()
+        out[scene] = scene_boxes("ground_truth_boxes", scene, manifest, ground_truth_boxes)
     total = sum(t.num_rows for t in out.values())
     context.add_output_metadata({"scenes": len(out), "boxes": total})
     return out

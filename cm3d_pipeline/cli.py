@@ -16,8 +16,9 @@ from cm3d_pipeline.errors import Cm3dError
 
 
 def _commands() -> dict[str, tuple[ModuleType, str]]:
-    from cm3d_pipeline import demo
+    from cm3d_pipeline import ablation, demo
     from cm3d_pipeline.evaluation import command as eval_command
+    from cm3d_pipeline.exports import command as export_command
     from cm3d_pipeline.importers import command as import_command
     from cm3d_pipeline.synth import command as synth_command
 
@@ -26,6 +27,8 @@ def _commands() -> dict[str, tuple[ModuleType, str]]:
         "import": (import_command, "convert a dataset (nuScenes, Argoverse 2, nuScenes sample) to cm3d MCAP logs"),
         "synth": (synth_command, "generate seeded synthetic scenes as cm3d MCAP logs"),
         "eval": (eval_command, "evaluate nuScenes-format predictions against ground truth"),
+        "export": (export_command, "write pseudo-labels as nuScenes results JSON or Foxglove-viewable MCAP"),
+        "ablation": (ablation, "regenerate the refinement ablation table (labeling DAG per configuration)"),
     }
 
 

@@ -2,39 +2,49 @@
 
 `dagster dev -w workspace.yaml` loads `defs`. Paths come from the resources' fields, which
 default to $CM3D_HOME/logs and $CM3D_HOME/labels (CM3D_HOME defaults to ~/.cm3d), resolved
-when a run or tick uses them.
+when a run or tick uses them. Models default to the offline backends (coco-ssd, grabcut).
 """
 
 from __future__ import annotations
 
 import dagster as dg
 
-from assets import ground_truth, scenes
+from assets import detection, evaluation, exports, ground_truth, lifting, scenes
 from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor
-from assets.partitions import FRAMES, SCENES
 from resources import LabelStoreIOManager, SensorLogStore
+from resources.models import Detector2D, Segmenter
 
 SCENE_ASSETS = [scenes.scene_manifest]
-FRAME_ASSETS = [ground_truth.ground_truth_boxes]
-ROLLUP_ASSETS = [ground_truth.scene_ground_truth]
-ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS
+FRAME_ASSETS = [ground_truth.ground_truth_boxes, detection.camera_detections, detection.camera_masks, *lifting.LIFTING_ASSETS]
+ROLLUP_ASSETS = [ground_truth.scene_ground_truth, evaluation.pseudo_label_eval, exports.scene_export]
+SUMMARY_ASSETS = [evaluation.pseudo_label_eval_all]
+ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS
 
 ingest_job = dg.define_asset_job("ingest_job", selection=dg.AssetSelection.assets(*SCENE_ASSETS),
                                  description="Per scene: read the log's summary into scene_manifest.")
 frames_job = dg.define_asset_job("frames_job", selection=dg.AssetSelection.assets(*FRAME_ASSETS),
-                                 description="Per scene: all per-frame stages over all keyframes, in one run.")
+                                 description="Per scene: every per-frame stage over all keyframes, in one run.")
 rollup_job = dg.define_asset_job("scene_rollup_job", selection=dg.AssetSelection.assets(*ROLLUP_ASSETS),
-                                 description="Per scene: scene-level results gathered from its frames.")
+                                 description="Per scene: ground truth, pseudo-label metrics and exports gathered from its frames.")
+summary_job = dg.define_asset_job("summary_job", selection=dg.AssetSelection.assets(*SUMMARY_ASSETS),
+                                  description="Pseudo-label metrics over every scene with ground truth.")
 
 
-def build_resources(log_dir: str = "", label_root: str = "") -> dict[str, object]:
-    """The resource dict; empty paths mean the $CM3D_HOME defaults."""
-    return {"sensor_logs": SensorLogStore(log_dir=log_dir), "io_manager": LabelStoreIOManager(root=label_root)}
+def build_resources(
+    log_dir: str = "", label_root: str = "", detector: Detector2D | None = None, segmenter: Segmenter | None = None
+) -> dict[str, object]:
+    """The resource dict; empty paths mean the $CM3D_HOME defaults, None models the offline defaults."""
+    return {
+        "sensor_logs": SensorLogStore(log_dir=log_dir),
+        "io_manager": LabelStoreIOManager(root=label_root),
+        "detector": detector or Detector2D(),
+        "segmenter": segmenter or Segmenter(),
+    }
 
 
 defs = dg.Definitions(
     assets=ALL_ASSETS,
-    jobs=[ingest_job, frames_job, rollup_job],
+    jobs=[ingest_job, frames_job, rollup_job, summary_job],
     sensors=[
         build_scene_log_sensor(ingest_job),
         build_scene_frames_sensor(frames_job),

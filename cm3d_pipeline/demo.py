@@ -1,9 +1,12 @@
 """`cm3d demo`: the offline end-to-end demo on synthetic scenes, run through Dagster.
 
 It generates seeded synthetic scenes into <out>/logs, registers them as partitions on a
-persistent local Dagster instance in <out>/dagster, materializes every stage that exists for
-every frame, and prints what was produced. Afterwards `dagster dev` on the same folders shows
-the runs and assets (the command to do so is printed).
+persistent local Dagster instance in <out>/dagster, materializes the whole labeling DAG for
+every frame (2D detections and masks, sweeps, cuboids, NMS, BEV boxes, late fusion), the
+per-scene metrics and exports, and prints what was produced. The 2D detector is the ORACLE
+(projected ground truth with noise and misses): the offline COCO detector cannot see the
+synthetic world's plain cuboids, so the demo measures the 3D stages, not a detector.
+Afterwards `dagster dev` on the same folders shows the runs and assets (the command is printed).
 """
 
 from __future__ import annotations
@@ -12,7 +15,6 @@ import argparse
 import logging
 import shutil
 import time
-from collections import Counter
 from pathlib import Path
 
 from cm3d_pipeline import paths
@@ -26,6 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=2, help="number of synthetic scenes (default 2)")
     parser.add_argument("--keyframes", type=int, default=None, help="keyframes per scene (default: the generator's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world (default 0)")
+    parser.add_argument("--segmenter", choices=("grabcut", "box"), default="grabcut",
+                        help="box-prompted segmenter (default grabcut; box is faster and coarser)")
+
+
+def classes_present(store: object, results: list) -> set[str]:
+    """Classes with ground truth in the demo's scenes (the AP of the others is 0 by definition)."""
+    return {c for r in results for c in store.read("scene_ground_truth", r.scene).column("class").to_pylist()}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from cm3d_pipeline.labelstore import LabelStore
     from cm3d_pipeline.local_runs import run_scenes
     from cm3d_pipeline.synth import SynthConfig, generate_scenes
+    from resources.models import Detector2D, Segmenter
 
     if args.scenes < 1:
         raise SystemExit("cm3d demo: --scenes must be at least 1")
@@ -51,15 +61,31 @@ def run(args: argparse.Namespace) -> int:
     print(f"generated {len(logs)} synthetic scenes in {time.perf_counter() - start:.1f} s -> {log_dir}")
 
     instance = dg.DagsterInstance.from_config(str(dagster_home))
-    results = run_scenes(instance, log_dir, label_dir, log_level="DEBUG" if args.verbose else "WARNING")
+    # ORACLE detections: ground truth projected with 5 % box noise, 10 % misses, a few false positives.
+    models = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
+                                     oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
+              "segmenter": Segmenter(backend=args.segmenter, grabcut_crop_px=128)}
+    start = time.perf_counter()
+    results = run_scenes(instance, log_dir, label_dir, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
+    print(f"labeled {sum(r.num_frames for r in results)} keyframes through Dagster in {time.perf_counter() - start:.1f} s "
+          "(2D detector: ORACLE, projected ground truth with noise)")
     store = LabelStore(label_dir)
     for result in results:
         manifest = store.read("scene_manifest", result.scene)
         gt = store.read("scene_ground_truth", result.scene)
-        classes = Counter(gt.column("class").to_pylist())
+        labels = sum(t.num_rows for _, t in store.iter_frames("fused_pseudo_labels", result.scene))
+        metrics = store.read("pseudo_label_eval", result.scene)
+        export = store.read("scene_export", result.scene)
         print(f"scene {result.scene}: {manifest['num_keyframes']} keyframes, {manifest['num_sweeps']} sweeps, "
-              f"{len(manifest['cameras'])} cameras, {manifest['num_lanes']} lanes; {gt.num_rows} ground-truth boxes "
-              f"({', '.join(f'{c} {n}' for c, n in sorted(classes.items()))}); {len(result.run_ids)} Dagster runs in {result.seconds:.1f} s")
+              f"{len(manifest['cameras'])} cameras, {manifest['num_lanes']} lanes; {gt.num_rows} ground-truth boxes, "
+              f"{labels} pseudo-labels; mAP {metrics['mAP']:.3f} NDS {metrics['NDS']:.3f}; {result.seconds:.1f} s")
+        print(f"  exports: {export['foxglove']} (open in Foxglove), {export['results_json']}")
+    summary = store.read("pseudo_label_eval_all")
+    print(f"pseudo-labels vs ground truth over {summary['scenes']} scenes: mAP {summary['mAP']:.3f}, NDS {summary['NDS']:.3f}, "
+          f"mATE {summary['mATE']:.3f}, mASE {summary['mASE']:.3f}, mAOE {summary['mAOE']:.3f}")
+    aps = summary["per_class_AP"]
+    print("  AP per class (mean over 0.5/1/2/4 m): " + ", ".join(
+        f"{c} {sum(v.values()) / len(v):.2f}" for c, v in aps.items() if c in classes_present(store, results)))
     stored = sum(1 for _ in label_dir.rglob("*") if _.is_file())
     print(f"label store: {stored} files under {label_dir}")
     print("browse the runs and assets with:")

@@ -9,8 +9,6 @@ unpartitioned ones. Arrow tables are Parquet, dicts and lists JSON, numpy arrays
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -18,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError
 
 SCENE_LEVEL = "scene"
@@ -27,19 +26,6 @@ _EXTENSIONS = (".parquet", ".json", ".npy", ".bin")
 
 class LabelStoreError(Cm3dError):
     """A stored value is missing, unreadable, or of a type the store cannot write."""
-
-
-def _atomic_write(path: Path, write: Any) -> None:
-    """Write through `write(tmp_path)` into a temp file beside `path`, then rename into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _write_json(obj: Any, tmp: Path) -> None:
@@ -94,7 +80,7 @@ class LabelStore:
             path, writer = stem.with_suffix(".bin"), lambda tmp: tmp.write_bytes(bytes(value))
         else:
             raise LabelStoreError(f"asset {asset}: cannot store a {type(value).__name__} (use an Arrow table, dict, list, ndarray or bytes)")
-        _atomic_write(path, writer)
+        atomic_write(path, writer)
         for ext in _EXTENSIONS:
             other = stem.with_suffix(ext)
             if other != path:

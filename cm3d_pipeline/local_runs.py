@@ -1,14 +1,18 @@
-"""Run the labeling DAG for given scenes in this process, through Dagster (demo, tests, CLI).
+"""Run the labeling DAG for given scenes in this process, through Dagster (demo, ablation, tests).
 
 It does what the sensors do on a deployment, in order: register the scene and frame
-partitions, then per scene one ingest run, one run over all its frames, one rollup run.
+partitions, then per scene one ingest run, one run over all its frames and one rollup run, and
+finally one summary run over all scenes.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import dagster as dg
 
@@ -28,24 +32,40 @@ class SceneRunResult:
     seconds: float
 
 
+def labeling_run_config(overrides: dict[str, Any] | None, log_level: str) -> dict[str, Any]:
+    """Run config giving every 3D stage the same LabelingConfig overrides (dotted keys)."""
+    from assets.lifting import LIFTING_ASSETS
+
+    config: dict[str, Any] = {"loggers": {"console": {"config": {"log_level": log_level}}}}
+    if overrides:
+        text = json.dumps(overrides)
+        config["ops"] = {a.op.name: {"config": {"overrides_json": text}} for a in LIFTING_ASSETS}
+    return config
+
+
 def run_scenes(
     instance: dg.DagsterInstance,
     log_dir: str | Path,
     label_root: str | Path,
     scenes: list[str] | None = None,
     *,
+    resources: dict[str, object] | None = None,
+    labeling_overrides: dict[str, Any] | None = None,
+    export_dir: str | Path | None = None,
     log_level: str = "INFO",
 ) -> list[SceneRunResult]:
     """Materialize every stage for the given scenes (default: all logs in `log_dir`).
 
+    Args:
+        resources: resource overrides (e.g. {"detector": Detector2D(backend="oracle")}) on top of
+            the code location's, whose paths are set to log_dir and label_root.
+        labeling_overrides: dotted LabelingConfig overrides for the 3D stages, e.g. {"nms.enabled": False}.
+        export_dir: where scene_export writes (default: `exports` beside `label_root`).
+        log_level: level of Dagster's console logger for these runs ("DEBUG" shows every event).
+
     Raises:
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
-
-    Args:
-        log_level: level of Dagster's console logger for these runs ("DEBUG" shows every event).
     """
-    import time
-
     from assets.partitions import register_scene_partitions, scene_frame_range_tags
     from cm3d_pipeline import definitions as d
 
@@ -56,18 +76,24 @@ def run_scenes(
         with SceneLog(found[scene].path) as log:
             counts[scene] = log.num_keyframes
     register_scene_partitions(instance, counts)
-    resources = d.build_resources(log_dir=str(log_dir), label_root=str(label_root))
-    quiet = {"loggers": {"console": {"config": {"log_level": log_level}}}}
+    res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
+    quiet = labeling_run_config(None, log_level)
+    frames_config = labeling_run_config(labeling_overrides, log_level)
+    exports = Path(export_dir) if export_dir is not None else Path(label_root).parent / "exports"
+    rollup_config = {**quiet, "ops": {"scene_export": {"config": {"export_dir": str(exports)}}}}
+
+    def materialize(selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:
+        return dg.materialize(d.ALL_ASSETS, selection=selection, instance=instance, resources=res, **kwargs)
+
     results = []
     for scene in chosen:
         start = time.perf_counter()
         logger.info("scene %s: %d keyframes", scene, counts[scene])
         runs = [
-            dg.materialize(d.SCENE_ASSETS, instance=instance, resources=resources, partition_key=scene, run_config=quiet),
-            dg.materialize(d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.FRAME_ASSETS, instance=instance, resources=resources,
-                           tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet),
-            dg.materialize(d.ROLLUP_ASSETS + d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.ROLLUP_ASSETS, instance=instance,
-                           resources=resources, partition_key=scene, run_config=quiet),
+            materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet),
+            materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=frames_config),
+            materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config),
         ]
         results.append(SceneRunResult(scene, counts[scene], tuple(r.run_id for r in runs), time.perf_counter() - start))
+    materialize(d.SUMMARY_ASSETS, run_config=quiet)
     return results

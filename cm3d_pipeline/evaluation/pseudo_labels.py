@@ -12,11 +12,10 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from cm3d_pipeline.classes import CLASSES
 from cm3d_pipeline.evaluation.loaders import parse_ground_truth, parse_predictions
-from cm3d_pipeline.evaluation.results_json import SampleRecord, boxes_to_ground_truth, boxes_to_results
+from cm3d_pipeline.evaluation.results_json import SampleRecord, boxes_to_ground_truth, boxes_to_results, finite_velocities
 from cm3d_pipeline.evaluation.runner import EvaluationReport, Protocol, evaluate
 
 
@@ -43,17 +42,10 @@ def evaluate_box_tables(
     Every sample is evaluated, with no boxes where a table has none. Ground-truth velocities
     may be NaN (as in nuScenes); predicted NaN velocities are written as 0.
     """
-    pred = _finite_velocities(pred)
+    pred = finite_velocities(pred)
     gt_loaded = parse_ground_truth(boxes_to_ground_truth(gt, samples), source="ground-truth table")
     pred_loaded = parse_predictions(boxes_to_results(pred, samples), source="prediction table")
     return evaluate(gt_loaded, pred_loaded, protocol=protocol, source="prediction table")
-
-
-def _finite_velocities(table: pa.Table) -> pa.Table:
-    for name in ("vx", "vy"):
-        column = table.column(name)
-        table = table.set_column(table.schema.get_field_index(name), name, pc.fill_null(pc.if_else(pc.is_nan(column), 0.0, column), 0.0))
-    return table
 
 
 _COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),

@@ -9,10 +9,7 @@ carry (`source`, `track_id`, `heading_source`) are not written; reading fills th
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +17,9 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
+from cm3d_pipeline.atomic import atomic_write_json
 from cm3d_pipeline.boxes import boxes_table
 from cm3d_pipeline.evaluation.errors import EvaluationInputError
 from cm3d_pipeline.evaluation.loaders import parse_ground_truth, parse_predictions
@@ -120,24 +119,18 @@ def results_to_boxes(
     })
 
 
-def write_json_atomic(path: str | Path, doc: Any) -> None:
-    """Write JSON to `path` via a temporary file in the same folder and `os.replace`.
+def finite_velocities(boxes: pa.Table) -> pa.Table:
+    """The table with NaN or null vx/vy set to 0: predictions must have finite velocities."""
+    for name in ("vx", "vy"):
+        column = boxes.column(name)
+        fixed = pc.fill_null(pc.if_else(pc.is_nan(column), 0.0, column), 0.0)
+        boxes = boxes.set_column(boxes.schema.get_field_index(name), name, fixed)
+    return boxes
 
-    Readers never see a partial file. NaN is not allowed (write None instead).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(doc, f, indent=2, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+def write_json_atomic(path: str | Path, doc: Any) -> None:
+    """Write JSON to `path` atomically (cm3d_pipeline.atomic). NaN is not allowed (write None instead)."""
+    atomic_write_json(path, doc)
 
 
 def _results(boxes: pa.Table, samples: Sequence[SampleRecord], *, ground_truth: bool) -> dict[str, list]:

@@ -77,7 +77,10 @@ class LiftConfig:
 
     Attributes:
         min_depth_m: points must be farther than this in front of a camera.
-        erode_masks: ablation switch; erode each mask with a square kernel before collecting points.
+        erode_masks: erode each mask with a square kernel before collecting points. Off by
+            default because the 2D stage already erodes what it stores (Segmenter resource,
+            erosion_iterations=1); the ablation turns the 2D erosion off and switches this one,
+            so that one place erodes and the row needs no re-segmentation.
         erosion_kernel_px, erosion_iterations: the erosion (3x3, once).
         min_points: masks with fewer points produce no box (reason "too_few_points").
         medoid_max_points: above this many points the medoid is computed on a deterministic
@@ -96,7 +99,7 @@ class LiftConfig:
     """
 
     min_depth_m: float = 2.3
-    erode_masks: bool = True
+    erode_masks: bool = False
     erosion_kernel_px: int = 3
     erosion_iterations: int = 1
     min_points: int = 1

@@ -11,7 +11,6 @@ boxes are dropped unless the config keeps them.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
+from cm3d_pipeline.atomic import atomic_write_json
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.iou import bev_iou_matrix
 from cm3d_pipeline.geometry import wrap_angle
@@ -72,12 +72,7 @@ class ScoreCalibration:
 
 def save_calibration(calibration: ScoreCalibration, path: str | Path) -> Path:
     """Write the artifact atomically (JSON with format and version)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(calibration.to_dict(), indent=2))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, calibration.to_dict())
 
 
 def load_calibration(path: str | Path) -> ScoreCalibration:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Literal
 
@@ -197,7 +196,13 @@ class SceneLog:
     # -- public API ---------------------------------------------------------------------------
     @property
     def name(self) -> str:
+        """The dataset's scene name, from the metadata (e.g. "scene-0061")."""
         return self.info.name
+
+    @property
+    def scene(self) -> str:
+        """The scene key: the file stem, which is also the Dagster partition key and fills box tables' `scene`."""
+        return self.path.stem
 
     @property
     def num_keyframes(self) -> int:
@@ -238,7 +243,7 @@ class SceneLog:
             raise SensorLogError(self.path, f"keyframe {index} has no LiDAR sweep", topic=topics.LIDAR, timestamp_ns=ref.lidar_timestamp_ns)
         points, ring = self._decode_points(sweep_msg, ref.lidar_timestamp_ns)
         sweep = LidarSweep(ref.lidar_timestamp_ns, points, T_global_from_ego=self._pose(poses, ref.lidar_timestamp_ns), ring=ring)
-        frame = Keyframe(scene=self.name, ref=ref, sweep=sweep, T_ego_from_lidar=self.T_ego_from_lidar, cameras=dict(self.cameras))
+        frame = Keyframe(scene=self.scene, ref=ref, sweep=sweep, T_ego_from_lidar=self.T_ego_from_lidar, cameras=dict(self.cameras))
         for cam in cams:
             t = ref.camera_timestamps_ns[cam]
             if (topics.camera_info_topic(cam), t) not in found:
@@ -377,6 +382,6 @@ class SceneLog:
                 cols["vx"].append(float(meta.get("vx", 0.0))); cols["vy"].append(float(meta.get("vy", 0.0)))
                 cols["attribute"].append(meta.get("attribute", ""))
         n = len(cols["x"])
-        return boxes_table({**cols, "scene": self.name, "frame": index, "timestamp": t, "score": 1.0,
+        return boxes_table({**cols, "scene": self.scene, "frame": index, "timestamp": t, "score": 1.0,
                             "source": "ground_truth", "heading_source": "ground_truth"} if n else
                            {**{k: np.zeros(0) for k in ("x", "y", "z", "length", "width", "height", "yaw")}})

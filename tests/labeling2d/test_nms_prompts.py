@@ -101,3 +101,12 @@ def test_resize_shrinks_to_fit_and_never_enlarges() -> None:
     small = np.zeros((180, 320, 3), np.uint8)
     assert resize_for_detection(small, (1024, 576))[0] is small
     assert resize_for_detection(np.zeros((900, 1600, 3), np.uint8), None)[1:] == (1.0, 1.0)
+
+
+def test_class_name_prompts_have_one_phrase_per_class() -> None:
+    from cm3d_pipeline.classes import CLASSES
+    from cm3d_pipeline.labeling.detectors.prompts import class_name_prompts
+
+    table = class_name_prompts()
+    assert len(table.phrases) == len(CLASSES) and table.class_of["traffic cone"] == "traffic_cone"
+    assert table.grounding_dino_text().startswith("car . truck")

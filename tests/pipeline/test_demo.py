@@ -23,5 +23,5 @@ def test_demo_end_to_end_twice(tmp_path: Path, capsys) -> None:
     assert gt.num_rows > 20 and set(gt.column("frame").to_pylist()) == {0, 1}
     # The persistent instance in <out>/dagster holds the runs of both invocations.
     instance = dg.DagsterInstance.from_config(str(out / "dagster"))
-    assert len(instance.get_runs()) == 2 * 2 * 3
+    assert len(instance.get_runs()) == 2 * (2 * 3 + 1)
     assert sorted(instance.get_dynamic_partitions("scene")) == ["synth-0000", "synth-0001"]

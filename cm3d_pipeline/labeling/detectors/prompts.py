@@ -79,3 +79,10 @@ def load_prompt_table(path: str | Path | None = None) -> PromptTable:
     except json.JSONDecodeError as exc:
         raise Cm3dError(f"{where}: not valid JSON ({exc})") from exc
     return prompt_table_from_dict(data, where=where)
+
+
+def class_name_prompts() -> PromptTable:
+    """One phrase per class, its name ("traffic_cone" -> "traffic cone"): the no-synonym ablation baseline."""
+    from cm3d_pipeline.classes import CLASSES
+
+    return prompt_table_from_dict({c: [c.replace("_", " ")] for c in CLASSES}, where="class-name prompts")

@@ -1,0 +1,82 @@
+"""Pseudo-label quality: the nuScenes metrics of fused_pseudo_labels against ground truth."""
+
+import base64
+
+import dagster as dg
+import pyarrow as pa
+
+from assets._frames import scene_boxes
+from assets.partitions import SCENE_OF_FRAME, SCENES
+from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, pr_curve_png, samples_from_manifest
+from cm3d_pipeline.evaluation.runner import EvaluationReport
+
+PREDICTIONS = "fused_pseudo_labels"
+
+
+def _report_metadata(report: EvaluationReport) -> dict[str, object]:
+    metrics = report.to_dict()
+    aps = report.metrics.label_aps
+    rows = ["| class | AP@0.5 | AP@1 | AP@2 | AP@4 |", "|---|---|---|---|---|"]
+    rows += [f"| {c} | " + " | ".join(f"{aps[c][t]:.3f}" for t in sorted(aps[c])) + " |" for c in sorted(aps)]
+    png = base64.b64encode(pr_curve_png(report)).decode()
+    return {
+        "mAP": float(metrics["mAP"]), "NDS": float(metrics["NDS"]), "samples": report.num_samples,
+        "per_class_AP": dg.MetadataValue.md("\n".join(rows)),
+        "pr_curves": dg.MetadataValue.md(f"![precision-recall at 2 m](data:image/png;base64,{png})"),
+    }
+
+
+@dg.asset(
+    partitions_def=SCENES,
+    ins={PREDICTIONS: dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "scene_ground_truth": dg.AssetIn(), "scene_manifest": dg.AssetIn()},
+    code_version="1",
+    group_name="evaluation",
+    backfill_policy=dg.BackfillPolicy.single_run(),
+)
+def pseudo_label_eval(
+    context: dg.AssetExecutionContext, fused_pseudo_labels: dict, scene_ground_truth: dict, scene_manifest: dict
+) -> dict[str, dict]:
+    """nuScenes metrics (mAP, NDS, TP errors, per-class AP) of each scene's pseudo-labels; PR curves in the UI."""
+    out: dict[str, dict] = {}
+    last_report = None
+    for scene, manifest in scene_manifest.items():
+        if not manifest["has_annotations"]:
+            out[scene] = {"evaluated": False, "reason": "the log has no ground truth"}
+            continue
+        pred = scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels)
+        last_report = evaluate_box_tables(pred, scene_ground_truth[scene], samples_from_manifest(manifest))
+        out[scene] = {"evaluated": True, **last_report.to_dict()}
+    if len(out) == 1 and last_report is not None:
+        context.add_output_metadata(_report_metadata(last_report))
+    else:
+        context.add_output_metadata({"scenes": len(out), "evaluated": sum(v["evaluated"] for v in out.values())})
+    return out
+
+
+@dg.asset(
+    ins={
+        PREDICTIONS: dg.AssetIn(partition_mapping=dg.AllPartitionMapping()),
+        "scene_ground_truth": dg.AssetIn(partition_mapping=dg.AllPartitionMapping()),
+        "scene_manifest": dg.AssetIn(partition_mapping=dg.AllPartitionMapping()),
+    },
+    code_version="1",
+    group_name="evaluation",
+)
+def pseudo_label_eval_all(
+    context: dg.AssetExecutionContext, fused_pseudo_labels: dict, scene_ground_truth: dict, scene_manifest: dict
+) -> dict:
+    """The same metrics over every scene that has ground truth, as one evaluation."""
+    preds, gts, samples = [], [], []
+    for scene, manifest in sorted(scene_manifest.items()):
+        if not manifest["has_annotations"] or scene not in scene_ground_truth:
+            continue
+        preds.append(scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels))
+        gts.append(scene_ground_truth[scene])
+        samples += samples_from_manifest(manifest)
+    if not samples:
+        context.add_output_metadata({"evaluated": False})
+        return {"evaluated": False, "reason": "no scene with ground truth"}
+    report = evaluate_box_tables(pa.concat_tables(preds), pa.concat_tables(gts), samples)
+    context.add_output_metadata({"scenes": len(gts), **_report_metadata(report)})
+    return {"evaluated": True, "scenes": len(gts), **report.to_dict()}
+

@@ -1,0 +1,1 @@
+"""Per-scene exports of pseudo-labels: a Foxglove MCAP overlay and nuScenes results JSON (docs/exports.md)."""
