@@ -6,7 +6,7 @@ medoid as the centre seed, the class prior as the size, the nearest lane's yaw a
 (vehicle classes and barriers) or a fixed heading, push the centre away from the ego by the
 compensation distance, and put z at the box centre (lowest masked point + h / 2). Output
 boxes follow BOX_SCHEMA in the global frame; `heading_source` and `num_points` say how each
-box was made.
+box was made. Masks to point groups: labeling/mask_points.py.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
@@ -23,9 +22,9 @@ from cm3d_pipeline.boxes import boxes_table, empty_boxes
 from cm3d_pipeline.labeling.accumulate import lidar_to_global
 from cm3d_pipeline.labeling.config import LiftConfig
 from cm3d_pipeline.labeling.lanes import LaneIndex
+from cm3d_pipeline.labeling.mask_points import mask_point_groups
 from cm3d_pipeline.labeling.medoid import medoid_index
 from cm3d_pipeline.labeling.priors import ShapePriors
-from cm3d_pipeline.projection import points_to_pixels
 from cm3d_pipeline.sensors.records import CameraInfo, Keyframe
 
 ATTRIBUTES = {
@@ -221,110 +220,3 @@ def lift_frame(
     boxes = cuboids_from_point_groups(points_global, [groups[i] for i in keep], [classes[i] for i in keep],
                                       scores[keep], geometry, lane_index, priors, config)
     return LiftResult(boxes, reasons, Counter(boxes.column("heading_source").to_pylist()), np.asarray(keep, np.int64))
-
-
-# -- masks to point groups ------------------------------------------------------------------
-# Masks arrive run-length encoded (column-major, labeling/records.py). Only the columns a mask
-# covers are decoded, so cost scales with the mask width, not the image size. Pixel lookups use
-# the mask's own image size: a 1024x576 mask of a 1600x900 camera is read at u * 1024 / 1600.
-def decode_rle_columns(runs: NDArray, height: int, width: int, pad: int = 1) -> tuple[int, NDArray]:
-    """Decode only the columns a mask touches (plus `pad` on each side).
-
-    Returns:
-        col0 and a (height, ncols) bool array: column c of the image is sub[:, c - col0]; a
-        mask with no foreground gives ncols = 0.
-
-    Raises:
-        ValueError: runs do not sum to height * width.
-    """
-    runs = np.asarray(runs, dtype=np.int64)
-    if runs.sum() != height * width:
-        raise ValueError(f"RLE runs sum to {int(runs.sum())}, expected {height} x {width} = {height * width}")
-    ends = np.cumsum(runs)
-    starts = ends - runs
-    fg = np.arange(len(runs)) % 2 == 1
-    fg &= runs > 0
-    if not fg.any():
-        return 0, np.zeros((height, 0), dtype=bool)
-    col0 = max(0, int(starts[fg].min()) // height - pad)
-    col1 = min(width - 1, int(ends[fg].max() - 1) // height + pad)
-    lo, hi = col0 * height, (col1 + 1) * height
-    s = np.clip(starts, lo, hi) - lo
-    e = np.clip(ends, lo, hi) - lo
-    flat = np.zeros(hi - lo, dtype=np.int8)
-    # Mark run starts +1 / ends -1 on foreground runs and integrate: O(pixels in the crop).
-    np.add.at(flat, s[fg & (e > s)], 1)
-    end_idx = e[fg & (e > s)]
-    np.add.at(flat, end_idx[end_idx < len(flat)], -1)
-    sub = np.cumsum(flat, dtype=np.int16).astype(bool)
-    return col0, sub.reshape(col1 - col0 + 1, height).T
-
-
-def erode(mask: NDArray, kernel_px: int, iterations: int) -> NDArray:
-    """Binary erosion with a kernel_px square kernel (cv2.erode), bool in, bool out."""
-    if iterations == 0 or mask.size == 0:
-        return mask
-    kernel = np.ones((kernel_px, kernel_px), np.uint8)
-    out = cv2.erode(mask.astype(np.uint8), kernel, iterations=iterations, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    return out.astype(bool)
-
-
-def mask_point_groups(
-    masks: pa.Table,
-    points_global: NDArray,
-    cameras: dict[str, CameraInfo],
-    poses_at_camera: dict[str, NDArray],
-    config: LiftConfig,
-) -> tuple[list[NDArray | None], list[str]]:
-    """Per mask row, the indices of points whose pixel lies in the (eroded) mask.
-
-    Args:
-        masks: MASK_SCHEMA rows.
-        points_global: (N, 3) float64, global frame.
-        cameras: calibration per camera; poses_at_camera: ego pose at each image's time.
-        config: min depth, erosion and min_points.
-
-    Returns:
-        groups: per row, an int64 index array, or None when the mask gets no box; reasons: per
-        row, "" or why it got none ("camera_missing", "no_points", "too_few_points").
-    """
-    n = masks.num_rows
-    groups: list[NDArray | None] = [None] * n
-    reasons = [""] * n
-    cams = masks.column("camera").to_pylist()
-    for cam in sorted(set(cams)):
-        rows = [i for i, c in enumerate(cams) if c == cam]
-        if cam not in cameras or cam not in poses_at_camera:
-            for i in rows:
-                reasons[i] = "camera_missing"
-            continue
-        info = cameras[cam]
-        uv, _, visible = points_to_pixels(points_global, info, poses_at_camera[cam], min_depth_m=config.min_depth_m)
-        vis_idx = np.flatnonzero(visible)
-        for i in rows:
-            groups[i], reasons[i] = _mask_group(masks, i, uv[vis_idx], vis_idx, info, config)
-    return groups, reasons
-
-
-def _mask_group(masks: pa.Table, row: int, uv: NDArray, idx: NDArray, info: CameraInfo, config: LiftConfig) -> tuple[NDArray | None, str]:
-    h = int(masks.column("image_height")[row].as_py())
-    w = int(masks.column("image_width")[row].as_py())
-    runs = np.asarray(masks.column("mask_rle")[row].values.to_numpy(zero_copy_only=False))
-    col0, sub = decode_rle_columns(runs, h, w)
-    if config.erode_masks:
-        sub = erode(sub, config.erosion_kernel_px, config.erosion_iterations)
-    if sub.shape[1] == 0 or len(idx) == 0:
-        return None, "no_points"
-    u = np.floor(uv[:, 0] * (w / info.width)).astype(np.int64)
-    v = np.floor(uv[:, 1] * (h / info.height)).astype(np.int64)
-    u = np.clip(u, 0, w - 1) - col0
-    v = np.clip(v, 0, h - 1)
-    in_cols = (u >= 0) & (u < sub.shape[1])
-    hit = np.zeros(len(idx), dtype=bool)
-    hit[in_cols] = sub[v[in_cols], u[in_cols]]
-    group = idx[hit]
-    if len(group) == 0:
-        return None, "no_points"
-    if len(group) < config.min_points:
-        return None, "too_few_points"
-    return group, ""

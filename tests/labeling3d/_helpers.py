@@ -1,4 +1,4 @@
-"""Test helpers: exact MASK_SCHEMA rows from synthetic instance images, GT-box point groups."""
+"""Test helpers: exact MASK_SCHEMA rows from synthetic instance images (labeling.instance_masks), GT-box point groups."""
 
 from __future__ import annotations
 
@@ -6,36 +6,15 @@ import numpy as np
 import pyarrow as pa
 
 from cm3d_pipeline.boxes import points_in_boxes
+from cm3d_pipeline.labeling.instance_masks import instance_masks
 from cm3d_pipeline.labeling.records import MASK_SCHEMA, encode_rle
 from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.sensors.records import Keyframe
-from cm3d_pipeline.synth.world import instance_of_track
 
 
 def exact_masks(log: SceneLog, frame: Keyframe, *, min_pixels: int = 30) -> pa.Table:
     """One MASK_SCHEMA row per annotated instance visible in each camera (score 1; prompt = GT track id)."""
-    gt = frame.annotations
-    by_instance = {instance_of_track(t): c for t, c in zip(gt.column("track_id").to_pylist(), gt.column("class").to_pylist())}
-    track_of = {instance_of_track(t): t for t in gt.column("track_id").to_pylist()}
-    rows: dict[str, list] = {f.name: [] for f in MASK_SCHEMA}
-    for cam in sorted(frame.instances):
-        ids = log.decode_instances(frame, cam)
-        h, w = ids.shape
-        for k in np.unique(ids):
-            if k == 0 or int(k) not in by_instance:
-                continue
-            mask = ids == k
-            if mask.sum() < min_pixels:
-                continue
-            vv, uu = np.nonzero(mask)
-            values = dict(scene=frame.scene, frame=frame.index, camera=cam, image_width=w, image_height=h,
-                          x1=float(uu.min()), y1=float(vv.min()), x2=float(uu.max() + 1), y2=float(vv.max() + 1),
-                          score=1.0, prompt=track_of[int(k)], source="oracle", segmenter="exact",
-                          mask_rle=encode_rle(mask).tolist(), mask_area=int(mask.sum()))
-            values["class"] = by_instance[int(k)]
-            for name in rows:
-                rows[name].append(values[name])
-    return pa.table(rows, schema=MASK_SCHEMA)
+    return instance_masks(log, frame, min_pixels=min_pixels)
 
 
 def gt_point_groups(points_global: np.ndarray, gt: pa.Table, *, min_points: int = 1) -> tuple[list[np.ndarray], list[int]]:

@@ -33,6 +33,10 @@ from tests.labeling3d._helpers import exact_masks
 
 PRIORS = load_shape_priors("llm")
 NOISE_M = 0.05
+# Exact instance masks come straight from the instance image, not from a 2D segmenter that
+# already eroded them, so lifting erodes them itself (whatever LiftConfig's default).
+EXACT = LiftConfig(erode_masks=True)
+NO_COMP = LiftConfig(erode_masks=True, compensate_medoid=False)
 
 
 def test_compensation_distance_is_not_swapped() -> None:
@@ -64,9 +68,9 @@ def lifted(synth_log: Path):
         points = accumulate_sweeps(log.sweeps(1, 3, "past"), frame.T_ego_from_lidar)
         index = LaneIndex.build(log.lanes)
     geometry = FrameGeometry.from_keyframe(frame)
-    on = lift_frame(masks, points, geometry, index, PRIORS, LiftConfig())
-    off = lift_frame(masks, points, geometry, index, PRIORS, LiftConfig(compensate_medoid=False))
-    single = lift_frame(masks, points[points[:, 4] == 0], geometry, index, PRIORS, LiftConfig(compensate_medoid=False))
+    on = lift_frame(masks, points, geometry, index, PRIORS, EXACT)
+    off = lift_frame(masks, points, geometry, index, PRIORS, NO_COMP)
+    single = lift_frame(masks, points[points[:, 4] == 0], geometry, index, PRIORS, NO_COMP)
     return frame, masks, geometry, on, off, single
 
 
@@ -114,8 +118,8 @@ def test_compensation_moves_cars_seen_from_behind_and_side_toward_the_truth(synt
             masks = exact_masks(log, frame)
             points = accumulate_sweeps(log.sweeps(k, 1), frame.T_ego_from_lidar)
             geometry = FrameGeometry.from_keyframe(frame)
-            on = lift_frame(masks, points, geometry, index, PRIORS, LiftConfig())
-            off = lift_frame(masks, points, geometry, index, PRIORS, LiftConfig(compensate_medoid=False))
+            on = lift_frame(masks, points, geometry, index, PRIORS, EXACT)
+            off = lift_frame(masks, points, geometry, index, PRIORS, NO_COMP)
             a, b = _errors(frame, masks, on), _errors(frame, masks, off)
             gt = frame.annotations
             gyaw = gt.column("yaw").to_numpy()[a["gt"]]

@@ -1,0 +1,38 @@
+"""`cm3d ablation` regenerates the refinement table by configuration alone."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from cm3d_pipeline.ablation import flat_overrides, run_ablation
+from cm3d_pipeline.labeling.config import LabelingConfig, ablation_configs
+from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.synth import SynthConfig, generate_scene
+from resources.models import Detector2D, Segmenter
+
+
+def test_rows_are_cumulative_and_round_trip_as_overrides() -> None:
+    rows = ablation_configs()
+    assert list(rows) == ["baseline", "+prompts", "+accumulation", "+erosion", "+compensation", "+nms", "+late_fusion"]
+    assert not rows["baseline"].nms.enabled and rows["+late_fusion"].fusion.enabled and rows["+late_fusion"].lift.compensate_medoid
+    for config in rows.values():
+        assert LabelingConfig().with_overrides(**json.loads(json.dumps(flat_overrides(config)))) == config
+
+
+def test_ablation_writes_a_table_with_one_row_per_configuration(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=0, name="synth-0000")
+    all_rows = ablation_configs()
+    rows = {name: all_rows[name] for name in ("+erosion", "+compensation")}
+    table = run_ablation(tmp_path / "ablation", logs, detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"), rows=rows)
+    assert [r["row"] for r in table] == ["+erosion", "+compensation"]
+    assert all(0.0 < r["mAP"] <= 1.0 for r in table)
+    # Compensation moves lifted centres toward the truth: translation error must fall.
+    assert table[1]["mATE"] < table[0]["mATE"]
+    assert table[1]["delta_mAP"] == table[1]["mAP"] - table[0]["mAP"]
+    text = (tmp_path / "ablation" / "ablation.md").read_text()
+    assert "| +compensation |" in text and "21.8" in text
+    assert json.loads((tmp_path / "ablation" / "ablation.json").read_text()) == table
+    # Each row has its own label store, with masks stored without the 2D stage's erosion.
+    assert LabelStore(tmp_path / "ablation" / "labels" / "erosion").frames("fused_pseudo_labels", "synth-0000") == ["000", "001"]
