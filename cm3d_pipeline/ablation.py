@@ -116,6 +116,7 @@ def add_arguments(parser: Any) -> None:
                         help="2D detector backend (default coco-ssd; oracle = projected ground truth, for synthetic data)")
     parser.add_argument("--weights", default="", help="model directory of grounding-dino / owlv2 / sam")
     parser.add_argument("--segmenter", choices=("grabcut", "box", "sam"), default="grabcut", help="segmenter backend (default grabcut)")
+    parser.add_argument("--grabcut-crop-px", type=int, default=256, help="GrabCut crop size (default 256; 128 is ~7x faster)")
 
 
 def run(args: Any) -> int:
@@ -123,7 +124,8 @@ def run(args: Any) -> int:
 
     detector = Detector2D(backend=args.detector, weights=args.weights if args.detector in ("grounding-dino", "owlv2") else "",
                           oracle_noise=0.05, oracle_miss_rate=0.1, oracle_min_lidar_points=5)
-    segmenter = Segmenter(backend=args.segmenter, weights=args.weights if args.segmenter == "sam" else "")
+    segmenter = Segmenter(backend=args.segmenter, weights=args.weights if args.segmenter == "sam" else "",
+                          grabcut_crop_px=args.grabcut_crop_px)
     scenes = [s for s in args.scenes.split(",") if s] if args.scenes else None
     table = run_ablation(args.out, args.logs, detector=detector, segmenter=segmenter, scenes=scenes)
     print(markdown_table(table))

@@ -16,7 +16,7 @@ from cm3d_pipeline.errors import Cm3dError
 
 
 def _commands() -> dict[str, tuple[ModuleType, str]]:
-    from cm3d_pipeline import ablation, demo
+    from cm3d_pipeline import ablation, demo, register
     from cm3d_pipeline.evaluation import command as eval_command
     from cm3d_pipeline.exports import command as export_command
     from cm3d_pipeline.importers import command as import_command
@@ -26,6 +26,7 @@ def _commands() -> dict[str, tuple[ModuleType, str]]:
         "demo": (demo, "generate synthetic scenes and run the labeling DAG through Dagster, offline"),
         "import": (import_command, "convert a dataset (nuScenes, Argoverse 2, nuScenes sample) to cm3d MCAP logs"),
         "synth": (synth_command, "generate seeded synthetic scenes as cm3d MCAP logs"),
+        "register": (register, "add the logs of a folder as scene/frame partitions of the Dagster instance ($DAGSTER_HOME)"),
         "eval": (eval_command, "evaluate nuScenes-format predictions against ground truth"),
         "export": (export_command, "write pseudo-labels as nuScenes results JSON or Foxglove-viewable MCAP"),
         "ablation": (ablation, "regenerate the refinement ablation table (labeling DAG per configuration)"),
