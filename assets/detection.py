@@ -8,7 +8,7 @@ import dagster as dg
 import pyarrow as pa
 
 from assets._frames import frames_by_scene
-from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME
+from assets.partitions import frame_asset
 from cm3d_pipeline.errors import PartitionError
 from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
 from cm3d_pipeline.labeling.overlay import counts, overlay_camera, overlay_markdown
@@ -31,13 +31,7 @@ def _frame_metadata(table: pa.Table, backend: str, blind: tuple[str, ...], oracl
     return meta
 
 
-@dg.asset(
-    partitions_def=FRAMES,
-    ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)},
-    code_version="1",
-    group_name="labeling_2d",
-    backfill_policy=FRAME_BACKFILL,
-)
+@frame_asset("labeling_2d")
 def camera_detections(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, detector: Detector2D, scene_manifest: dict[str, dict]
 ) -> dict[str, pa.Table]:
@@ -57,13 +51,7 @@ def camera_detections(
     return out
 
 
-@dg.asset(
-    partitions_def=FRAMES,
-    ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "camera_detections": dg.AssetIn()},
-    code_version="1",
-    group_name="labeling_2d",
-    backfill_policy=FRAME_BACKFILL,
-)
+@frame_asset("labeling_2d", camera_detections=dg.AssetIn())
 def camera_masks(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, segmenter: Segmenter,
     scene_manifest: dict[str, dict], camera_detections: dict[str, pa.Table],

@@ -6,17 +6,11 @@ import dagster as dg
 import pyarrow as pa
 
 from assets._frames import frames_by_scene, scene_boxes
-from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME, SCENES
+from assets.partitions import SCENE_OF_FRAME, SCENES, frame_asset
 from cm3d_pipeline.boxes import empty_boxes
 from resources.sensor_logs import SensorLogStore
 
-@dg.asset(
-    partitions_def=FRAMES,
-    ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)},
-    code_version="1",
-    group_name="ground_truth",
-    backfill_policy=FRAME_BACKFILL,
-)
+@frame_asset("ground_truth")
 def ground_truth_boxes(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, scene_manifest: dict[str, dict]
 ) -> dict[str, pa.Table]:

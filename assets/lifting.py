@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 
 from assets._frames import frames_by_scene
-from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME
+from assets.partitions import frame_asset
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
@@ -29,7 +29,6 @@ from cm3d_pipeline.labeling.records import MASK_SCHEMA
 from resources.sensor_logs import SensorLogStore
 
 GROUP = "labeling_3d"
-_MANIFEST = {"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)}
 
 
 class LabelingRunConfig(dg.Config):
@@ -41,12 +40,7 @@ class LabelingRunConfig(dg.Config):
         return LabelingConfig().with_overrides(**json.loads(self.overrides_json or "{}"))
 
 
-def _decorate(**ins: dg.AssetIn):
-    return dg.asset(partitions_def=FRAMES, ins={**_MANIFEST, **ins}, code_version="1", group_name=GROUP,
-                    backfill_policy=FRAME_BACKFILL)
-
-
-@_decorate()
+@frame_asset(GROUP)
 def lidar_sweeps(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
                  scene_manifest: dict[str, dict]) -> dict[str, np.ndarray]:
     """Accumulated sweeps per keyframe: (N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s."""
@@ -63,7 +57,7 @@ def lidar_sweeps(context: dg.AssetExecutionContext, config: LabelingRunConfig, s
     return out
 
 
-@_decorate(lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
+@frame_asset(GROUP, lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
 def frame_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
                   scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray],
                   camera_masks: dict[str, pa.Table]) -> dict[str, pa.Table]:
@@ -92,7 +86,7 @@ def frame_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, 
     return out
 
 
-@dg.asset(partitions_def=FRAMES, code_version="1", group_name=GROUP, backfill_policy=FRAME_BACKFILL)
+@frame_asset(GROUP, with_manifest=False)
 def nms_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, frame_cuboids: dict[str, pa.Table]) -> dict[str, pa.Table]:
     """Frame cuboids after per-class circle NMS across cameras (pass-through when switched off)."""
     cfg = config.labeling().nms
@@ -102,7 +96,7 @@ def nms_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, fr
     return out
 
 
-@_decorate(lidar_sweeps=dg.AssetIn())
+@frame_asset(GROUP, lidar_sweeps=dg.AssetIn())
 def bev_boxes(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
               scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray]) -> dict[str, pa.Table]:
     """Class-agnostic LiDAR-only boxes per keyframe (BOX_SCHEMA, global frame, class "object")."""
@@ -123,7 +117,7 @@ def bev_boxes(context: dg.AssetExecutionContext, config: LabelingRunConfig, sens
     return out
 
 
-@dg.asset(partitions_def=FRAMES, code_version="1", group_name=GROUP, backfill_policy=FRAME_BACKFILL)
+@frame_asset(GROUP, with_manifest=False)
 def fused_pseudo_labels(context: dg.AssetExecutionContext, config: LabelingRunConfig, nms_cuboids: dict[str, pa.Table],
                         bev_boxes: dict[str, pa.Table]) -> dict[str, pa.Table]:
     """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global)."""

@@ -47,3 +47,11 @@ def missing_frame_keys(existing: list[str], num_frames: int) -> list[str]:
     """Frame keys "000".. up to num_frames - 1 that `existing` lacks, in increasing order."""
     have = set(existing)
     return [frame_key(i) for i in range(num_frames) if frame_key(i) not in have]
+
+
+def frame_asset(group_name: str, *, with_manifest: bool = True, code_version: str = "1", **ins: dg.AssetIn):
+    """The decorator of a per-frame asset: FRAMES partitions, one run per scene, and (by default)
+    the scene_manifest of each frame's scene as an input, plus any other inputs."""
+    manifest = {"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)} if with_manifest else {}
+    return dg.asset(partitions_def=FRAMES, ins={**manifest, **ins}, code_version=code_version, group_name=group_name,
+                    backfill_policy=FRAME_BACKFILL)

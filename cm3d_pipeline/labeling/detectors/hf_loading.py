@@ -32,10 +32,8 @@ def require_transformers(purpose: str) -> ModuleType:
             importlib.import_module(module)
         except ImportError as exc:
             raise MissingExtraError(module, "transformers", purpose) from exc
-    import torch
-
-    # Random-weight and small models produce denormals that slow CPU inference ~10x.
-    torch.set_flush_denormal(True)
+    # No torch.set_flush_denormal here: it changes the FPU mode of the whole process (it crashed
+    # scipy's KD-tree later in the same process). Random-weight test models set it in a fixture.
     return importlib.import_module("transformers")
 
 
