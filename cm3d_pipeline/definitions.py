@@ -18,7 +18,8 @@ SCENE_ASSETS = [scenes.scene_manifest]
 FRAME_ASSETS = [ground_truth.ground_truth_boxes, detection.camera_detections, detection.camera_masks, *lifting.LIFTING_ASSETS]
 ROLLUP_ASSETS = [ground_truth.scene_ground_truth, evaluation.pseudo_label_eval, exports.scene_export]
 SUMMARY_ASSETS = [evaluation.pseudo_label_eval_all]
-ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS
+ABLATION_ASSETS = [evaluation.ablation_table]
+ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS + ABLATION_ASSETS
 
 ingest_job = dg.define_asset_job("ingest_job", selection=dg.AssetSelection.assets(*SCENE_ASSETS),
                                  description="Per scene: read the log's summary into scene_manifest.")
@@ -26,6 +27,8 @@ frames_job = dg.define_asset_job("frames_job", selection=dg.AssetSelection.asset
                                  description="Per scene: every per-frame stage over all keyframes, in one run.")
 rollup_job = dg.define_asset_job("scene_rollup_job", selection=dg.AssetSelection.assets(*ROLLUP_ASSETS),
                                  description="Per scene: ground truth, pseudo-label metrics and exports gathered from its frames.")
+ablation_job = dg.define_asset_job("ablation_job", selection=dg.AssetSelection.assets(*ABLATION_ASSETS),
+                                   description="The refinement ablation table: the labeling DAG once per configuration row.")
 summary_job = dg.define_asset_job("summary_job", selection=dg.AssetSelection.assets(*SUMMARY_ASSETS),
                                   description="Pseudo-label metrics over every scene with ground truth.")
 
@@ -44,7 +47,7 @@ def build_resources(
 
 defs = dg.Definitions(
     assets=ALL_ASSETS,
-    jobs=[ingest_job, frames_job, rollup_job, summary_job],
+    jobs=[ingest_job, frames_job, rollup_job, summary_job, ablation_job],
     sensors=[
         build_scene_log_sensor(ingest_job),
         build_scene_frames_sensor(frames_job),

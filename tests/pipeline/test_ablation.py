@@ -36,3 +36,22 @@ def test_ablation_writes_a_table_with_one_row_per_configuration(tmp_path: Path) 
     assert json.loads((tmp_path / "ablation" / "ablation.json").read_text()) == table
     # Each row has its own label store, with masks stored without the 2D stage's erosion.
     assert LabelStore(tmp_path / "ablation" / "labels" / "erosion").frames("fused_pseudo_labels", "synth-0000") == ["000", "001"]
+
+
+def test_ablation_asset_materializes_the_table(tmp_path: Path) -> None:
+    import dagster as dg
+
+    from assets.evaluation import ablation_table
+    from cm3d_pipeline import definitions as d
+
+    logs = tmp_path / "logs"
+    generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=1, name="synth-0000")
+    resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"),
+                                  detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"))
+    config = {"ops": {"ablation_table": {"config": {"out_dir": str(tmp_path / "ablation"), "rows": ["+nms"]}}}}
+    with dg.instance_for_test() as instance:
+        result = dg.materialize([ablation_table], resources=resources, run_config=config, instance=instance)
+    assert result.success
+    (row,) = LabelStore(tmp_path / "labels").read("ablation_table")
+    assert row["row"] == "+nms" and 0.0 < row["mAP"] <= 1.0
+    assert "| +nms |" in (tmp_path / "ablation" / "ablation.md").read_text()
