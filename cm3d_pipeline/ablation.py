@@ -14,12 +14,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import dagster as dg
-
 from cm3d_pipeline.atomic import atomic_write_json, atomic_write_text
 from cm3d_pipeline.labeling.config import LabelingConfig, ablation_configs
 from cm3d_pipeline.labelstore import LabelStore
-from cm3d_pipeline.local_runs import run_scenes
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +64,10 @@ def run_ablation(
     Returns:
         One dict per row: name, mAP, NDS, the TP errors, and the change in mAP from the row before.
     """
+    import dagster as dg
+
+    from cm3d_pipeline.local_runs import run_scenes
+
     out_dir = Path(out_dir)
     rows = rows or ablation_configs()
     (out_dir / "dagster").mkdir(parents=True, exist_ok=True)
