@@ -38,19 +38,27 @@ _VELOCITY_MAX_SPAN_NS = 3_000_000_000  # as nusc.box_velocity: 2 x 1.5 s for a c
 _RIDER_MARGIN_M = 0.3
 
 
-def read_annotations(path: Path) -> dict[str, NDArray]:
-    """Columns of an AV2 annotations.feather as numpy arrays.
+def read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
+    """An Argoverse 2 feather table that must have `columns`.
 
     Raises:
-        DatasetError: the file cannot be read or lacks a column.
+        DatasetError: the file is missing, cannot be read, or lacks a column.
     """
+    if not path.is_file():
+        raise DatasetError(path, "required Argoverse 2 file is missing")
     try:
         table = feather.read_table(path)
     except (OSError, pa.ArrowInvalid) as exc:
-        raise DatasetError(path, f"cannot read the annotations ({exc})") from exc
-    missing = [c for c in _COLUMNS if c not in table.column_names]
+        raise DatasetError(path, f"cannot read the feather file ({exc})") from exc
+    missing = [c for c in columns if c not in table.column_names]
     if missing:
-        raise DatasetError(path, f"annotations lack columns {missing}")
+        raise DatasetError(path, f"missing columns {missing}")
+    return table
+
+
+def read_annotations(path: Path) -> dict[str, NDArray]:
+    """Columns of an AV2 annotations.feather as numpy arrays (DatasetError when unreadable)."""
+    table = read_feather(path, tuple(_COLUMNS))
     return {c: table.column(c).to_numpy(zero_copy_only=False) for c in _COLUMNS}
 
 

@@ -21,13 +21,12 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.feather as feather
 from numpy.typing import NDArray
 
 from cm3d_pipeline.errors import DatasetError
 from cm3d_pipeline.geometry import make_transform
 from cm3d_pipeline.importers import _av2_annotations, _av2_map
+from cm3d_pipeline.importers._av2_annotations import read_feather
 from cm3d_pipeline.importers._common import (
     ImageSource, ImportResult, KeyframeSource, ScenePlan, SweepSource, check_outputs, write_scene,
 )
@@ -88,22 +87,9 @@ def _is_log(path: Path) -> bool:
 
 def read_sweep(path: Path) -> tuple[NDArray, NDArray]:
     """An AV2 sweep feather -> points (N, 4) float32 x, y, z, intensity (ego frame), ring (N,)."""
-    table = _read_feather(path, ("x", "y", "z", "intensity", "laser_number"))
+    table = read_feather(path, ("x", "y", "z", "intensity", "laser_number"))
     points = np.stack([table.column(c).to_numpy().astype(np.float32) for c in ("x", "y", "z", "intensity")], 1)
     return points, table.column("laser_number").to_numpy().astype(np.float32)
-
-
-def _read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
-    if not path.is_file():
-        raise DatasetError(path, "required Argoverse 2 file is missing")
-    try:
-        table = feather.read_table(path)
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise DatasetError(path, f"cannot read the feather file ({exc})") from exc
-    missing = [c for c in columns if c not in table.column_names]
-    if missing:
-        raise DatasetError(path, f"missing columns {missing}")
-    return table
 
 
 # -- planning -------------------------------------------------------------------------------------
@@ -150,7 +136,7 @@ def _keyframe_times(log_dir: Path, sweep_times: list[int], annotations: dict[str
 def read_poses(path: Path) -> PoseTable:
     """city_SE3_egovehicle.feather as a PoseTable (T_global_from_ego; global = city frame)."""
     cols = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
-    table = _read_feather(path, cols)
+    table = read_feather(path, cols)
     c = {name: table.column(name).to_numpy() for name in cols}
     return PoseTable(c["timestamp_ns"], np.stack([c["qw"], c["qx"], c["qy"], c["qz"]], 1),
                      np.stack([c["tx_m"], c["ty_m"], c["tz_m"]], 1), source=path)
@@ -158,9 +144,9 @@ def read_poses(path: Path) -> PoseTable:
 
 def read_cameras(calib_dir: Path) -> dict[str, CameraInfo]:
     """Calibration of every camera in intrinsics.feather, keyed by AV2 camera name."""
-    intr = _read_feather(calib_dir / "intrinsics.feather",
+    intr = read_feather(calib_dir / "intrinsics.feather",
                          ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2", "k3", "height_px", "width_px"))
-    extr = _read_feather(calib_dir / "egovehicle_SE3_sensor.feather",
+    extr = read_feather(calib_dir / "egovehicle_SE3_sensor.feather",
                          ("sensor_name", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"))
     extrinsics = {row["sensor_name"]: row for row in extr.to_pylist()}
     cameras = {}
