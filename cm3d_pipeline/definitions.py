@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dagster as dg
 
-from assets import detection, evaluation, exports, ground_truth, lifting, scenes
+from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes
 from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor
 from resources import LabelStoreIOManager, SensorLogStore
 from resources.models import Detector2D, Segmenter
@@ -19,7 +19,8 @@ FRAME_ASSETS = [ground_truth.ground_truth_boxes, detection.camera_detections, de
 ROLLUP_ASSETS = [ground_truth.scene_ground_truth, evaluation.pseudo_label_eval, exports.scene_export]
 SUMMARY_ASSETS = [evaluation.pseudo_label_eval_all]
 ABLATION_ASSETS = [evaluation.ablation_table]
-ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS + ABLATION_ASSETS
+CALIBRATION_ASSETS = [calibration.fusion_calibration]
+ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS + ABLATION_ASSETS + CALIBRATION_ASSETS
 
 ingest_job = dg.define_asset_job("ingest_job", selection=dg.AssetSelection.assets(*SCENE_ASSETS),
                                  description="Per scene: read the log's summary into scene_manifest.")

@@ -63,3 +63,31 @@ def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Pat
         assert off.success
         store_off = LabelStore(tmp_path / "labels_off")
         assert store_off.read("nms_cuboids", "synth-3d", "000").num_rows == store_off.read("frame_cuboids", "synth-3d", "000").num_rows
+
+
+def test_fusion_calibration_is_fitted_on_held_out_scenes_and_used_by_fusion(tmp_path: Path) -> None:
+    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.labeling.fusion import load_calibration
+    from cm3d_pipeline.local_runs import run_scenes
+    from cm3d_pipeline.synth import SynthConfig, generate_scene
+    from resources.models import Detector2D, Segmenter
+
+    logs, labels = tmp_path / "logs", tmp_path / "labels"
+    for i in range(2):
+        generate_scene(logs / f"synth-000{i}.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=i, name=f"synth-000{i}")
+    models = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backend="box")}
+    with dg.instance_for_test() as instance:
+        run_scenes(instance, logs, labels, resources=models, log_level="WARNING")
+        config = {"ops": {"fusion_calibration": {"config": {"held_out_scenes": ["synth-0000"]}}}}
+        result = dg.materialize(d.ALL_ASSETS, selection=d.CALIBRATION_ASSETS, instance=instance, run_config=config,
+                                resources=d.build_resources(log_dir=str(logs), label_root=str(labels), **models))
+        assert result.success
+        artifact = labels / "fusion_calibration" / "all.json"
+        calibration = load_calibration(artifact)
+        assert calibration.fitted_on == ("synth-0000",) and calibration.num_samples > 0 and calibration.parameter != 1.0
+        # The other scene's fusion uses the artifact through the 3D stages' overrides.
+        run_scenes(instance, logs, labels, scenes=["synth-0001"], resources=models, log_level="WARNING",
+                   labeling_overrides={"fusion.calibration_path": str(artifact)})
+        event = instance.get_latest_materialization_event(dg.AssetKey("fused_pseudo_labels"))
+        used = event.asset_materialization.metadata["calibration"].value
+        assert used["fitted_on"] == ["synth-0000"] and used["parameter"] == calibration.parameter
