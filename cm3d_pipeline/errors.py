@@ -48,6 +48,26 @@ class PartitionError(Cm3dError):
         super().__init__(f"partition {partition_key!r}: {problem}")
 
 
+class ConfigValueError(Cm3dError):
+    """A configuration value is out of range; the message names the config, the field and the value.
+
+    Subclasses set `config_name`, the prefix that says which configuration is at fault.
+    """
+
+    config_name = "config"
+
+    def __init__(self, field_name: str, value: object, problem: str) -> None:
+        self.field_name = field_name
+        self.value = value
+        super().__init__(f"{self.config_name} {field_name}={value!r}: {problem}")
+
+    @classmethod
+    def require(cls, ok: bool, field_name: str, value: object, problem: str) -> None:
+        """Raise this error for `field_name` unless `ok`."""
+        if not ok:
+            raise cls(field_name, value, problem)
+
+
 class MissingExtraError(Cm3dError):
     """An optional dependency is not installed; the message says which pip install fixes it."""
 

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.errors import ConfigValueError
 
 SweepDirection = Literal["past", "future"]
 PriorTable = Literal["llm", "dataset_mean"]
@@ -29,18 +29,13 @@ NMS_THRESHOLDS_M2 = {
 }
 
 
-class LabelingConfigError(Cm3dError):
+class LabelingConfigError(ConfigValueError):
     """A labeling parameter is out of range; the message names the field and the value."""
 
-    def __init__(self, field_name: str, value: object, problem: str) -> None:
-        self.field_name = field_name
-        self.value = value
-        super().__init__(f"labeling config {field_name}={value!r}: {problem}")
+    config_name = "labeling config"
 
 
-def _require(ok: bool, name: str, value: object, problem: str) -> None:
-    if not ok:
-        raise LabelingConfigError(name, value, problem)
+_require = LabelingConfigError.require
 
 
 @dataclass(frozen=True)

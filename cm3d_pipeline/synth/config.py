@@ -17,22 +17,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.errors import ConfigValueError
 from cm3d_pipeline.geometry import make_transform, yaw_to_quat
 
 
-class SynthConfigError(Cm3dError):
+class SynthConfigError(ConfigValueError):
     """A generator setting is out of range; the message names the field and the value."""
 
-    def __init__(self, field_name: str, value: object, problem: str) -> None:
-        self.field_name = field_name
-        self.value = value
-        super().__init__(f"synthetic-scene config: {field_name}={value!r}: {problem}")
+    config_name = "synthetic-scene config:"
 
 
-def _require(ok: bool, field_name: str, value: object, problem: str) -> None:
-    if not ok:
-        raise SynthConfigError(field_name, value, problem)
+_require = SynthConfigError.require
 
 
 @dataclass(frozen=True)
