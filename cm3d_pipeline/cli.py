@@ -10,26 +10,36 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from types import ModuleType
+from typing import Any, Callable
 
 from cm3d_pipeline.errors import Cm3dError
 
+Command = tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Any], str]
 
-def _commands() -> dict[str, tuple[ModuleType, str]]:
+
+def _commands() -> dict[str, Command]:
     from cm3d_pipeline import ablation, demo, register
     from cm3d_pipeline.evaluation import command as eval_command
     from cm3d_pipeline.exports import command as export_command
     from cm3d_pipeline.importers import command as import_command
     from cm3d_pipeline.synth import command as synth_command
+    from cm3d_pipeline.training import command as training_command
+
+    def module(m: Any, help_text: str) -> Command:
+        return (m.add_arguments, m.run, help_text)
 
     return {
-        "demo": (demo, "generate synthetic scenes and run the labeling DAG through Dagster, offline"),
-        "import": (import_command, "convert a dataset (nuScenes, Argoverse 2, nuScenes sample) to cm3d MCAP logs"),
-        "synth": (synth_command, "generate seeded synthetic scenes as cm3d MCAP logs"),
-        "register": (register, "add the logs of a folder as scene/frame partitions of the Dagster instance ($DAGSTER_HOME)"),
-        "eval": (eval_command, "evaluate nuScenes-format predictions against ground truth"),
-        "export": (export_command, "write pseudo-labels as nuScenes results JSON or Foxglove-viewable MCAP"),
-        "ablation": (ablation, "regenerate the refinement ablation table (labeling DAG per configuration)"),
+        "demo": module(demo, "generate synthetic scenes and run the labeling DAG through Dagster, offline"),
+        "import": module(import_command, "convert a dataset (nuScenes, Argoverse 2, nuScenes sample) to cm3d MCAP logs"),
+        "synth": module(synth_command, "generate seeded synthetic scenes as cm3d MCAP logs"),
+        "register": module(register, "add the logs of a folder as scene/frame partitions of the Dagster instance ($DAGSTER_HOME)"),
+        "eval": module(eval_command, "evaluate nuScenes-format predictions against ground truth"),
+        "export": module(export_command, "write pseudo-labels as nuScenes results JSON or Foxglove-viewable MCAP"),
+        "ablation": module(ablation, "regenerate the refinement ablation table (labeling DAG per configuration)"),
+        "train": (training_command.add_train_arguments, training_command.run_train,
+                  "train a CenterPoint detector on a box asset of the label store (pseudo-labels or ground truth)"),
+        "predict": (training_command.add_predict_arguments, training_command.run_predict,
+                    "run a trained detector over the logs' keyframes and write nuScenes results JSON"),
     }
 
 
@@ -38,10 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cm3d", description="CM3D shelf-supervised 3D pseudo-labeling pipeline")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, help_text) in _commands().items():
+    for name, (add_arguments, run, help_text) in _commands().items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        module.add_arguments(p)
-        p.set_defaults(_run=module.run)
+        add_arguments(p)
+        p.set_defaults(_run=run)
     return parser
 
 

@@ -1,0 +1,172 @@
+"""`cm3d train` and `cm3d predict`: the detector from the command line (docs/training.md).
+
+`cm3d train` learns a per-frame box asset of the label store (pseudo-labels or ground truth) on
+the logs' LiDAR and writes RUN_DIR/checkpoint.pt and RUN_DIR/train.json; `--nproc N` runs it
+under torchrun with N processes. `cm3d predict` runs a checkpoint over every keyframe of the
+chosen scenes and writes nuScenes results JSON with the sample tokens `cm3d export` uses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, TextIO
+
+logger = logging.getLogger(__name__)
+
+
+def _scenes(text: str | None) -> list[str] | None:
+    return [s.strip() for s in text.split(",") if s.strip()] if text else None
+
+
+# -- cm3d train ---------------------------------------------------------------------------------
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the `cm3d train` options."""
+    from cm3d_pipeline.training.config import preset_names
+
+    parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder of <scene>.mcap sensor logs")
+    parser.add_argument("--labels", required=True, metavar="LABEL_ROOT", help="the label store holding the targets")
+    parser.add_argument("--targets", required=True, metavar="ASSET",
+                        help="per-frame box asset to learn, e.g. fused_pseudo_labels or ground_truth_boxes")
+    parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder: checkpoint.pt and train.json")
+    parser.add_argument("--scenes", metavar="A,B", help="comma-separated scenes (default: every scene the asset has)")
+    parser.add_argument("--preset", default="nuscenes", choices=preset_names(),
+                        help="model and schedule preset (default nuscenes; tiny learns the synthetic world on a CPU)")
+    parser.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
+    parser.add_argument("--batch-size", type=int, help="frames per step over all processes (default: the preset's)")
+    parser.add_argument("--lr", type=float, help="one-cycle maximum learning rate (default: the preset's)")
+    parser.add_argument("--seed", type=int, help="seed of initialisation, data order and augmentation (default 0)")
+    parser.add_argument("--workers", type=int, help="DataLoader worker processes (default: the preset's)")
+    parser.add_argument("--points", choices=("log", "lidar_sweeps"),
+                        help="read points from the logs (the preset's sweeps, default) or the stored lidar_sweeps asset")
+    parser.add_argument("--copy-paste", choices=("auto", "on", "off"), default="auto",
+                        help="copy-paste augmentation; auto (default) is on when every target box is ground truth")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
+                        help="override any config field, e.g. --set augment.rotate_rad=0 (repeatable)")
+    parser.add_argument("--init", metavar="CKPT", help="initialise from this checkpoint (e.g. a pre-trained detector)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    parser.add_argument("--nproc", type=int, default=1, help="processes (GPUs) to train with, via torchrun (default 1)")
+    parser.add_argument("--restart", action="store_true", help="start over even if RUN_DIR holds a checkpoint")
+
+
+def training_config(args: argparse.Namespace) -> Any:
+    """The TrainingConfig the `cm3d train` arguments describe (copy-paste still 'auto')."""
+    from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
+
+    config = TrainingConfig.preset_config(args.preset)
+    overrides: dict[str, Any] = {
+        "optim.epochs": args.epochs, "optim.batch_size": args.batch_size, "optim.lr_max": args.lr,
+        "optim.seed": args.seed, "optim.num_workers": args.workers, "data.points_source": args.points,
+    }
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise TrainingConfigError(item, None, "--set needs FIELD=JSON, e.g. optim.epochs=5")
+        try:
+            overrides[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key.strip()] = value
+    if args.copy_paste != "auto":
+        overrides["augment.copy_paste"] = args.copy_paste == "on"
+    return config.with_overrides(**overrides)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Train (or re-launch under torchrun with --nproc > 1); returns the exit code."""
+    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
+        return _launch_torchrun(args.nproc)
+    from cm3d_pipeline.training.trainer import train_detector
+    from cm3d_pipeline.training.training_set import build_training_set
+
+    if int(os.environ.get("RANK", "0")) > 0:
+        logging.getLogger().setLevel(logging.WARNING)
+    config = training_config(args)
+    data = build_training_set(args.logs, args.labels, args.targets, config, scenes=_scenes(args.scenes))
+    if args.copy_paste == "auto" and config.augment.copy_paste != data.stats.ground_truth_only:
+        config = config.with_overrides(**{"augment.copy_paste": data.stats.ground_truth_only})
+    logger.info("copy-paste augmentation %s (%s)", "on" if config.augment.copy_paste else "off",
+                "every target box is ground truth" if data.stats.ground_truth_only and args.copy_paste == "auto"
+                else f"--copy-paste {args.copy_paste}")
+    result = train_detector(config, data, args.out, init=args.init, device=args.device, restart=args.restart)
+    if int(os.environ.get("RANK", "0")) == 0:
+        last = result.history[-1] if result.history else {}
+        print(f"trained {config.preset} on {len(data.frames)} frames of {args.targets}: {len(result.history)} epochs, "
+              f"final loss {last.get('loss', float('nan')):.4f}, {result.seconds:.1f} s")
+        print(f"checkpoint: {result.checkpoint}")
+        print(f"summary:    {result.summary}")
+    return 0
+
+
+def _launch_torchrun(nproc: int) -> int:
+    """Run this same `cm3d train` command under torchrun with `nproc` processes."""
+    argv = sys.argv[1:]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "cm3d_pipeline.cli", *argv]
+    logger.info("launching %d processes: %s", nproc, " ".join(cmd))
+    return subprocess.call(cmd)
+
+
+# -- cm3d predict -------------------------------------------------------------------------------
+def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the `cm3d predict` options."""
+    parser.add_argument("--checkpoint", required=True, metavar="CKPT", help="a checkpoint written by cm3d train")
+    parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder of <scene>.mcap sensor logs")
+    parser.add_argument("--labels", metavar="LABEL_ROOT",
+                        help="the label store (needed when the model reads the stored lidar_sweeps)")
+    parser.add_argument("--scenes", metavar="A,B", help="comma-separated scenes (default: every log in LOG_DIR)")
+    parser.add_argument("--out", required=True, metavar="PRED.json", help="nuScenes results JSON to write")
+    parser.add_argument("--gt-out", metavar="GT.json",
+                        help="also write the same samples' ground truth (from the logs) in the cm3d eval --gt format")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    parser.add_argument("--batch-size", type=int, default=1, help="frames per forward pass (default 1)")
+
+
+def run_predict(args: argparse.Namespace, *, stream: TextIO | None = None) -> int:
+    """Predict every keyframe of the chosen scenes and write the results JSON."""
+    import pyarrow as pa
+
+    from cm3d_pipeline.evaluation.results_json import boxes_to_ground_truth, boxes_to_results, write_json_atomic
+    from cm3d_pipeline.labelstore import LabelStore
+    from cm3d_pipeline.scenes import discover_logs
+    from cm3d_pipeline.training.errors import TrainingDataError
+    from cm3d_pipeline.training.frames import FrameReader
+    from cm3d_pipeline.training.predict import load_detector, predict_frames
+
+    out = stream if stream is not None else sys.stdout
+    detector = load_detector(args.checkpoint, args.device)
+    scenes = _scenes(args.scenes) or sorted(discover_logs(args.logs))
+    if not scenes:
+        raise TrainingDataError(f"{args.logs}: no <scene>.mcap logs to predict")
+    reader = FrameReader(args.logs, detector.config.data, labels=LabelStore(args.labels) if args.labels else None)
+    frames = [ref for scene in scenes for ref in reader.frames(scene)]
+    samples = [reader.sample(ref) for ref in frames]
+    tables = predict_frames(detector, reader, frames, batch_size=max(1, args.batch_size))
+    boxes = pa.concat_tables(tables.values())
+    meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+    write_json_atomic(args.out, boxes_to_results(boxes, samples, meta=meta))
+    out.write(f"{boxes.num_rows} boxes over {len(frames)} keyframes of {len(scenes)} scenes -> {args.out}\n")
+    if args.gt_out:
+        gt = _ground_truth(reader, scenes)
+        write_json_atomic(args.gt_out, boxes_to_ground_truth(gt, samples))
+        out.write(f"ground truth of the same samples ({gt.num_rows} boxes) -> {args.gt_out}\n")
+    reader.close()
+    return 0
+
+
+def _ground_truth(reader: Any, scenes: list[str]) -> Any:
+    import pyarrow as pa
+
+    from cm3d_pipeline.training.errors import TrainingDataError
+
+    tables = []
+    for scene in scenes:
+        log = reader.log(scene)
+        if not log.info.has_annotations:
+            raise TrainingDataError(f"--gt-out: scene {scene} ({log.path}) has no ground-truth annotations")
+        tables += [log.keyframe(i).annotations for i in range(log.num_keyframes)]
+    return pa.concat_tables([t for t in tables if t is not None])

@@ -1,0 +1,250 @@
+"""The training loop: AdamW + one-cycle, gradient clipping, per-epoch atomic checkpoints, resume, DDP.
+
+Determinism: weights come from `build_centerpoint(config, seed)`, the data order of epoch e
+from a generator seeded by (seed, e), a frame's augmentation from (seed, e, frame), so a run
+resumed from its last checkpoint reaches the same final weights as an uninterrupted one (CPU),
+and N processes under torchrun follow the loss curve of one process with the same global batch.
+
+`train_detector` writes `<out>/checkpoint.pt` (after every epoch) and `<out>/train.json`
+(config, frames, targets, loss terms per epoch, seconds), both atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from cm3d_pipeline.atomic import atomic_write_json
+from cm3d_pipeline.training.checkpoint import (
+    InitReport, checkpoint_config, file_sha256, initialise_from, read_checkpoint, save_checkpoint,
+)
+from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.copy_paste import ObjectDatabase
+from cm3d_pipeline.training.dataset import EpochBatchSampler, TrainingDataset, collate
+from cm3d_pipeline.training.distributed import ProcessInfo, process_info, sum_over_processes, sync_batchnorm
+from cm3d_pipeline.training.errors import CheckpointError, TrainingDataError
+from cm3d_pipeline.training.frames import FrameRef
+from cm3d_pipeline.training.losses import LOSS_TERMS, centerpoint_loss
+from cm3d_pipeline.training.model import CenterPoint, build_centerpoint, count_parameters
+from cm3d_pipeline.training.training_set import TrainingSet
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint.pt"
+SUMMARY_NAME = "train.json"
+_PROGRESS_EVERY_S = 30.0
+
+
+@dataclass
+class TrainResult:
+    """A finished run: where its files are and what it measured."""
+
+    checkpoint: Path
+    summary: Path
+    history: list[dict[str, Any]]
+    seconds: float
+    resumed_from_epoch: int = 0
+
+
+def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Path, *, init: str | Path | None = None,
+                   device: str = "cpu", restart: bool = False) -> TrainResult:
+    """Train a CenterPoint on `data`, resuming from `<out_dir>/checkpoint.pt` when it holds this run.
+
+    Args:
+        config: the full training config (preset plus overrides).
+        data: frames, targets and reader.
+        out_dir: run folder; checkpoint.pt and train.json go there.
+        init: initialise from this checkpoint (backbone always; head tasks with the same
+            classes); ignored when resuming.
+        device: "cpu" or "cuda" ("cuda" under torchrun takes the process's local GPU).
+        restart: start over even if out_dir holds a checkpoint of this or another run.
+
+    Raises:
+        TrainingDataError: no frames; CheckpointError: a checkpoint that does not fit.
+    """
+    if not data.frames:
+        raise TrainingDataError("no training frames (the chosen scenes have no keyframes with targets)")
+    proc = process_info(device)
+    out = Path(out_dir)
+    ckpt_path = out / CHECKPOINT_NAME
+    frames_json = _frames_json(data.frames)
+    digest = data.digest()
+    resume = None if restart or not ckpt_path.exists() else _resumable(ckpt_path, config, frames_json, digest)
+    batch = _effective_batch(config.optim.batch_size, len(data.frames), proc.world_size)
+
+    model = build_centerpoint(config, seed=config.optim.seed)
+    init_report: InitReport | None = None
+    if resume is None and init is not None:
+        init_report = initialise_from(model, init, config)
+    model.to(proc.device)
+    if proc.distributed and config.optim.sync_batchnorm:
+        sync_batchnorm(model, proc.device)
+    net: nn.Module = model
+    if proc.distributed:
+        ids = [proc.device.index] if proc.device.type == "cuda" else None
+        net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
+
+    steps_per_epoch = len(data.frames) // batch
+    optimizer, scheduler = _optimiser(model, config, steps_per_epoch)
+    amp = config.optim.mixed_precision and proc.device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    start_epoch, history = 0, []
+    if resume is not None:
+        model.load_state_dict(resume["model"])
+        optimizer.load_state_dict(resume["optimizer"])
+        scheduler.load_state_dict(resume["scheduler"])
+        if resume.get("scaler"):
+            scaler.load_state_dict(resume["scaler"])
+        start_epoch, history = int(resume["epoch"]), list(resume.get("history", []))
+        init_report_dict = resume.get("init")
+        if proc.is_main:
+            logger.info("resuming %s at epoch %d of %d", ckpt_path, start_epoch + 1, config.optim.epochs)
+    else:
+        init_report_dict = init_report.to_dict() if init_report else None
+
+    database = _database(config, data) if config.augment.copy_paste else None
+    dataset = TrainingDataset(data.frames, data.targets, data.reader, config, database)
+    summary = {
+        "format": "cm3d-train-run", "preset": config.preset, "config": config.to_dict(),
+        "classes": list(config.classes), "parameters": count_parameters(model), "device": str(proc.device),
+        "world_size": proc.world_size, "batch_size": batch, "steps_per_epoch": steps_per_epoch,
+        "targets": data.description, "targets_sha256": digest, "num_frames": len(data.frames), "frames": frames_json,
+        "init": init_report_dict, "copy_paste_objects": len(database) if database is not None else None,
+    }
+    if proc.is_main:
+        logger.info("training %s on %d frames (%s), %d parameters, batch %d x %d steps per epoch, %s, %d process(es)",
+                    config.preset, len(data.frames), data.description.get("asset", "targets"), summary["parameters"],
+                    batch, steps_per_epoch, proc.device, proc.world_size)
+    started = time.perf_counter()
+    previous_seconds = float(sum(h.get("seconds", 0.0) for h in history))
+    empty: set[FrameRef] = set()
+    for epoch in range(start_epoch, config.optim.epochs):
+        record = _run_epoch(net, model, dataset, optimizer, scheduler, scaler, config, proc, epoch, batch, amp, empty)
+        history.append(record)
+        if proc.is_main:
+            logger.info("epoch %d/%d  loss %.4f (heatmap %.4f, offset %.4f, z %.4f, size %.4f, rotation %.4f, "
+                        "velocity %.4f)  lr %.2e  %.1f frames/s  %.1f s", epoch + 1, config.optim.epochs, record["loss"],
+                        record["heatmap"], record["offset"], record["z"], record["size"], record["rotation"],
+                        record["velocity"], record["lr"], record["frames_per_s"], record["seconds"])
+            save_checkpoint(ckpt_path, {
+                "config": config.to_dict(), "epoch": epoch + 1, "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "scaler": scaler.state_dict() if amp else None, "history": history, "frames": frames_json,
+                "targets_sha256": digest, "init": init_report_dict,
+            })
+            _write_summary(out, summary, history, previous_seconds + time.perf_counter() - started, empty, ckpt_path)
+    if proc.distributed:
+        torch.distributed.barrier()
+    seconds = previous_seconds + time.perf_counter() - started
+    if proc.is_main:
+        _write_summary(out, summary, history, seconds, empty, ckpt_path, final=True)
+    return TrainResult(ckpt_path, out / SUMMARY_NAME, history, seconds, start_epoch)
+
+
+def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, optimizer: torch.optim.Optimizer,
+               scheduler: Any, scaler: torch.amp.GradScaler, config: TrainingConfig, proc: ProcessInfo, epoch: int,
+               batch: int, amp: bool, empty: set[FrameRef]) -> dict[str, Any]:
+    sampler = EpochBatchSampler(len(dataset), batch, seed=config.optim.seed, epoch=epoch, rank=proc.rank,
+                                world_size=proc.world_size)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate,
+                                         num_workers=config.optim.num_workers)
+    net.train()
+    reducer = sum_over_processes if proc.distributed else None
+    sums = torch.zeros(len(LOSS_TERMS), dtype=torch.float64)
+    start = last_report = time.perf_counter()
+    steps = 0
+    for steps, frames in enumerate(loader, start=1):
+        empty.update(frames.empty_refs())
+        frames = frames.to(proc.device)
+        autocast = torch.autocast("cuda", dtype=torch.float16) if amp else nullcontext()
+        with autocast:
+            output = net(frames.points, frames.batch_index, frames.size)
+        terms = centerpoint_loss(output, frames.targets, config.loss, count_reducer=reducer)
+        # DDP averages gradients over processes; the loss is already normalised by global counts
+        scaler.scale(terms["loss"] * proc.world_size).backward()
+        scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip_norm)
+        scaler.step(optimizer)
+        scaler.update()
+        optimizer.zero_grad(set_to_none=True)
+        scheduler.step()
+        sums += torch.stack([terms[name].detach().double().cpu() for name in LOSS_TERMS])
+        if proc.is_main and time.perf_counter() - last_report > _PROGRESS_EVERY_S:
+            last_report = time.perf_counter()
+            logger.info("  epoch %d: step %d/%d, loss %.4f", epoch + 1, steps, len(sampler), float(sums[0]) / steps)
+    sums = sum_over_processes(sums)
+    seconds = time.perf_counter() - start
+    means = (sums / max(steps, 1)).tolist()
+    record: dict[str, Any] = {"epoch": epoch + 1, **dict(zip(LOSS_TERMS, means))}
+    record.update({"lr": float(scheduler.get_last_lr()[0]), "steps": steps, "seconds": seconds,
+                   "frames_per_s": steps * batch / seconds if seconds > 0 else 0.0})
+    return record
+
+
+def _optimiser(model: nn.Module, config: TrainingConfig, steps_per_epoch: int) -> tuple[torch.optim.Optimizer, Any]:
+    o = config.optim
+    optimizer = torch.optim.AdamW(model.parameters(), lr=o.lr_max / o.div_factor, betas=(o.momentum_range[0], 0.999),
+                                  weight_decay=o.weight_decay)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=o.lr_max, total_steps=max(1, o.epochs * steps_per_epoch), pct_start=o.pct_start,
+        div_factor=o.div_factor, base_momentum=min(o.momentum_range), max_momentum=max(o.momentum_range),
+        cycle_momentum=True, anneal_strategy="cos")
+    return optimizer, scheduler
+
+
+def _effective_batch(batch: int, num_frames: int, world: int) -> int:
+    """The global batch, shrunk (to a multiple of the process count) when there are fewer frames."""
+    if batch % world:
+        raise TrainingDataError(f"batch size {batch} is not divisible by the {world} training processes")
+    if num_frames >= batch:
+        return batch
+    shrunk = (num_frames // world) * world
+    if shrunk == 0:
+        raise TrainingDataError(f"{num_frames} training frames cannot feed {world} processes (at least one frame each)")
+    logger.warning("only %d training frames: global batch reduced from %d to %d", num_frames, batch, shrunk)
+    return shrunk
+
+
+def _database(config: TrainingConfig, data: TrainingSet) -> ObjectDatabase:
+    logger.info("building the copy-paste object database from %d frames", len(data.frames))
+    started = time.perf_counter()
+    db = ObjectDatabase.build(data.frames, data.targets, data.reader.points, config.augment.copy_paste_min_points)
+    counts = {config.classes[k]: v for k, v in db.counts().items()}
+    logger.info("copy-paste database: %d objects (%s) in %.1f s", len(db), ", ".join(f"{k} {v}" for k, v in counts.items()),
+                time.perf_counter() - started)
+    return db
+
+
+def _frames_json(frames: list[FrameRef]) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for ref in frames:
+        out.setdefault(ref.scene, []).append(ref.frame)
+    return out
+
+
+def _resumable(path: Path, config: TrainingConfig, frames: dict[str, list[int]], digest: str) -> dict[str, Any] | None:
+    """The checkpoint at `path` when it belongs to this run (same config, frames and targets)."""
+    doc = read_checkpoint(path)
+    stored = checkpoint_config(doc, path)
+    if stored != config or doc.get("frames") != frames or doc.get("targets_sha256") != digest:
+        what = ("its config differs" if stored != config else
+                "it was trained on other frames" if doc.get("frames") != frames else "its targets differ")
+        raise CheckpointError(path, f"the run folder holds another run ({what}); choose another --out or pass --restart")
+    return doc
+
+
+def _write_summary(out: Path, summary: dict[str, Any], history: list[dict[str, Any]], seconds: float,
+                   empty: set[FrameRef], ckpt: Path, final: bool = False) -> None:
+    doc = dict(summary)
+    doc.update({"epochs": history, "epochs_done": len(history), "finished": final and len(history) == summary["config"]["optim"]["epochs"],
+                "seconds": seconds, "frames_without_points": sorted(str(r) for r in empty), "checkpoint": ckpt.name})
+    if final:
+        doc["checkpoint_sha256"] = file_sha256(ckpt)
+    atomic_write_json(out / SUMMARY_NAME, doc)
