@@ -102,13 +102,20 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+ARGV_ENV = "CM3D_TORCHRUN_ARGV"
+
+
 def _launch_torchrun(nproc: int) -> int:
-    """Run this same `cm3d train` command under torchrun with `nproc` processes."""
-    argv = sys.argv[1:]
+    """Run this same `cm3d train` command under torchrun with `nproc` processes.
+
+    The arguments travel in an environment variable: torchrun's own parser would take options
+    such as --logs for abbreviations of its --logs-specs.
+    """
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "cm3d_pipeline.cli", *argv]
-    logger.info("launching %d processes: %s", nproc, " ".join(cmd))
-    return subprocess.call(cmd)
+           "-m", "cm3d_pipeline.training.command"]
+    env = dict(os.environ, **{ARGV_ENV: json.dumps(sys.argv[1:])})
+    logger.info("launching %d processes: %s (arguments in $%s)", nproc, " ".join(cmd), ARGV_ENV)
+    return subprocess.call(cmd, env=env)
 
 
 # -- cm3d predict -------------------------------------------------------------------------------
@@ -170,3 +177,9 @@ def _ground_truth(reader: Any, scenes: list[str]) -> Any:
             raise TrainingDataError(f"--gt-out: scene {scene} ({log.path}) has no ground-truth annotations")
         tables += [log.keyframe(i).annotations for i in range(log.num_keyframes)]
     return pa.concat_tables([t for t in tables if t is not None])
+
+
+if __name__ == "__main__":  # a torchrun worker started by _launch_torchrun
+    from cm3d_pipeline.cli import main
+
+    sys.exit(main(json.loads(os.environ[ARGV_ENV])))

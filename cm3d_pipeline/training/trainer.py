@@ -74,6 +74,9 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
     proc = process_info(device)
     out = Path(out_dir)
     ckpt_path = out / CHECKPOINT_NAME
+    if proc.is_main and out.is_dir():
+        for stale in out.glob(f".{CHECKPOINT_NAME}.*.partial"):  # left by a killed run's interrupted write
+            stale.unlink(missing_ok=True)
     frames_json = _frames_json(data.frames)
     digest = data.digest()
     resume = None if restart or not ckpt_path.exists() else _resumable(ckpt_path, config, frames_json, digest)
@@ -104,10 +107,12 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
             scaler.load_state_dict(resume["scaler"])
         start_epoch, history = int(resume["epoch"]), list(resume.get("history", []))
         init_report_dict = resume.get("init")
+        resumes = list(resume.get("resumed_at", [])) + ([start_epoch] if start_epoch < config.optim.epochs else [])
         if proc.is_main:
             logger.info("resuming %s at epoch %d of %d", ckpt_path, start_epoch + 1, config.optim.epochs)
     else:
         init_report_dict = init_report.to_dict() if init_report else None
+        resumes = []
 
     database = _database(config, data) if config.augment.copy_paste else None
     dataset = TrainingDataset(data.frames, data.targets, data.reader, config, database)
@@ -117,6 +122,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
         "world_size": proc.world_size, "batch_size": batch, "steps_per_epoch": steps_per_epoch,
         "targets": data.description, "targets_sha256": digest, "num_frames": len(data.frames), "frames": frames_json,
         "init": init_report_dict, "copy_paste_objects": len(database) if database is not None else None,
+        "resumed_at": resumes,
     }
     if proc.is_main:
         logger.info("training %s on %d frames (%s), %d parameters, batch %d x %d steps per epoch, %s, %d process(es)",
@@ -137,7 +143,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
                 "config": config.to_dict(), "epoch": epoch + 1, "model": model.state_dict(),
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict() if amp else None, "history": history, "frames": frames_json,
-                "targets_sha256": digest, "init": init_report_dict,
+                "targets_sha256": digest, "init": init_report_dict, "resumed_at": resumes,
             })
             _write_summary(out, summary, history, previous_seconds + time.perf_counter() - started, empty, ckpt_path)
     if proc.distributed:
@@ -158,6 +164,7 @@ def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, opt
     net.train()
     reducer = sum_over_processes if proc.distributed else None
     sums = torch.zeros(len(LOSS_TERMS), dtype=torch.float64)
+    step_losses: list[float] = []
     start = last_report = time.perf_counter()
     steps = 0
     for steps, frames in enumerate(loader, start=1):
@@ -175,7 +182,9 @@ def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, opt
         scaler.update()
         optimizer.zero_grad(set_to_none=True)
         scheduler.step()
-        sums += torch.stack([terms[name].detach().double().cpu() for name in LOSS_TERMS])
+        step = torch.stack([terms[name].detach().double().cpu() for name in LOSS_TERMS])
+        sums += step
+        step_losses.append(float(sum_over_processes(step[:1])))
         if proc.is_main and time.perf_counter() - last_report > _PROGRESS_EVERY_S:
             last_report = time.perf_counter()
             logger.info("  epoch %d: step %d/%d, loss %.4f", epoch + 1, steps, len(sampler), float(sums[0]) / steps)
@@ -184,7 +193,7 @@ def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, opt
     means = (sums / max(steps, 1)).tolist()
     record: dict[str, Any] = {"epoch": epoch + 1, **dict(zip(LOSS_TERMS, means))}
     record.update({"lr": float(scheduler.get_last_lr()[0]), "steps": steps, "seconds": seconds,
-                   "frames_per_s": steps * batch / seconds if seconds > 0 else 0.0})
+                   "frames_per_s": steps * batch / seconds if seconds > 0 else 0.0, "step_loss": step_losses})
     return record
 
 
