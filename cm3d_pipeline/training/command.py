@@ -35,8 +35,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="per-frame box asset to learn, e.g. fused_pseudo_labels or ground_truth_boxes")
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder: checkpoint.pt and train.json")
     parser.add_argument("--scenes", metavar="A,B", help="comma-separated scenes (default: every scene the asset has)")
+    parser.add_argument("--frames", metavar="FRAMES.json",
+                        help='train on exactly these keyframes: {"scene": [keyframe indices, ...]} (a train.json\'s "frames")')
     parser.add_argument("--preset", default="nuscenes", choices=preset_names(),
                         help="model and schedule preset (default nuscenes; tiny learns the synthetic world on a CPU)")
+    parser.add_argument("--config", metavar="CONFIG.json",
+                        help="start from this full training config (a TrainingConfig dict, or a train.json) instead of --preset")
     parser.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
     parser.add_argument("--batch-size", type=int, help="frames per step over all processes (default: the preset's)")
     parser.add_argument("--lr", type=float, help="one-cycle maximum learning rate (default: the preset's)")
@@ -58,7 +62,7 @@ def training_config(args: argparse.Namespace) -> Any:
     """The TrainingConfig the `cm3d train` arguments describe (copy-paste still 'auto')."""
     from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 
-    config = TrainingConfig.preset_config(args.preset)
+    config = _config_file(args.config) if args.config else TrainingConfig.preset_config(args.preset)
     overrides: dict[str, Any] = {
         "optim.epochs": args.epochs, "optim.batch_size": args.batch_size, "optim.lr_max": args.lr,
         "optim.seed": args.seed, "optim.num_workers": args.workers, "data.points_source": args.points,
@@ -86,7 +90,8 @@ def run_train(args: argparse.Namespace) -> int:
     if int(os.environ.get("RANK", "0")) > 0:
         logging.getLogger().setLevel(logging.WARNING)
     config = training_config(args)
-    data = build_training_set(args.logs, args.labels, args.targets, config, scenes=_scenes(args.scenes))
+    frames = _frames_file(args.frames) if args.frames else None
+    data = build_training_set(args.logs, args.labels, args.targets, config, scenes=_scenes(args.scenes), frames=frames)
     if args.copy_paste == "auto" and config.augment.copy_paste != data.stats.ground_truth_only:
         config = config.with_overrides(**{"augment.copy_paste": data.stats.ground_truth_only})
     logger.info("copy-paste augmentation %s (%s)", "on" if config.augment.copy_paste else "off",
@@ -103,6 +108,35 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 ARGV_ENV = "CM3D_TORCHRUN_ARGV"
+
+
+def _config_file(path: str) -> Any:
+    from cm3d_pipeline.training.config import TrainingConfig
+    from cm3d_pipeline.training.errors import TrainingDataError
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise TrainingDataError(f"--config {path}: cannot be read as JSON ({exc})") from exc
+    if isinstance(doc, dict) and "config" in doc and isinstance(doc["config"], dict):
+        doc = doc["config"]  # a train.json
+    if not isinstance(doc, dict):
+        raise TrainingDataError(f"--config {path}: expected a JSON object (a TrainingConfig dict or a train.json)")
+    return TrainingConfig.from_dict(doc)
+
+
+def _frames_file(path: str) -> list[Any]:
+    """Frames from {"scene": [indices]} JSON."""
+    from cm3d_pipeline.training.errors import TrainingDataError
+    from cm3d_pipeline.training.frames import FrameRef
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise TrainingDataError(f"--frames {path}: cannot be read as JSON ({exc})") from exc
+    if not isinstance(doc, dict) or not all(isinstance(v, list) and all(isinstance(i, int) for i in v) for v in doc.values()):
+        raise TrainingDataError(f'--frames {path}: expected {{"scene": [keyframe indices, ...]}}')
+    return [FrameRef(scene, i) for scene, indices in doc.items() for i in indices]
 
 
 def _launch_torchrun(nproc: int) -> int:

@@ -300,6 +300,8 @@ class OptimConfig:
 
     Attributes:
         epochs: passes over the training frames.
+        min_steps: train at least this many optimiser steps, raising the epochs when the frames
+            are few (a small label budget gets a schedule long enough to learn; 0 = off).
         batch_size: frames per optimiser step over all processes (the global batch), so the same
             config trains the same model on 1 or N processes.
         lr_max, div_factor, pct_start, momentum_range: one-cycle schedule (lr from lr_max /
@@ -313,6 +315,7 @@ class OptimConfig:
     """
 
     epochs: int = 20
+    min_steps: int = 0
     batch_size: int = 4
     lr_max: float = 1e-3
     div_factor: float = 10.0
@@ -327,6 +330,7 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         _require(self.epochs >= 1, "optim.epochs", self.epochs, "must be >= 1")
+        _require(self.min_steps >= 0, "optim.min_steps", self.min_steps, "must be >= 0")
         _require(self.batch_size >= 1, "optim.batch_size", self.batch_size, "must be >= 1")
         _require(self.lr_max > 0 and self.div_factor >= 1, "optim.lr_max/div_factor", (self.lr_max, self.div_factor), "need lr > 0, div >= 1")
         _require(0 < self.pct_start < 1, "optim.pct_start", self.pct_start, "must be in (0, 1)")
@@ -375,6 +379,11 @@ class TrainingConfig:
     @property
     def classes(self) -> tuple[str, ...]:
         return self.data.classes
+
+    def epochs_for(self, steps_per_epoch: int) -> int:
+        """Epochs to run: `optim.epochs`, raised until `optim.min_steps` steps are reached."""
+        needed = -(-self.optim.min_steps // max(1, steps_per_epoch))
+        return max(self.optim.epochs, needed)
 
     @property
     def head_shape(self) -> tuple[int, int]:

@@ -95,7 +95,8 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
         net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
 
     steps_per_epoch = len(data.frames) // batch
-    optimizer, scheduler = _optimiser(model, config, steps_per_epoch)
+    epochs = config.epochs_for(steps_per_epoch)
+    optimizer, scheduler = _optimiser(model, config, steps_per_epoch * epochs)
     amp = config.optim.mixed_precision and proc.device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     start_epoch, history = 0, []
@@ -107,9 +108,9 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
             scaler.load_state_dict(resume["scaler"])
         start_epoch, history = int(resume["epoch"]), list(resume.get("history", []))
         init_report_dict = resume.get("init")
-        resumes = list(resume.get("resumed_at", [])) + ([start_epoch] if start_epoch < config.optim.epochs else [])
+        resumes = list(resume.get("resumed_at", [])) + ([start_epoch] if start_epoch < epochs else [])
         if proc.is_main:
-            logger.info("resuming %s at epoch %d of %d", ckpt_path, start_epoch + 1, config.optim.epochs)
+            logger.info("resuming %s at epoch %d of %d", ckpt_path, start_epoch + 1, epochs)
     else:
         init_report_dict = init_report.to_dict() if init_report else None
         resumes = []
@@ -119,24 +120,24 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
     summary = {
         "format": "cm3d-train-run", "preset": config.preset, "config": config.to_dict(),
         "classes": list(config.classes), "parameters": count_parameters(model), "device": str(proc.device),
-        "world_size": proc.world_size, "batch_size": batch, "steps_per_epoch": steps_per_epoch,
+        "world_size": proc.world_size, "batch_size": batch, "steps_per_epoch": steps_per_epoch, "epochs_planned": epochs,
         "targets": data.description, "targets_sha256": digest, "num_frames": len(data.frames), "frames": frames_json,
         "init": init_report_dict, "copy_paste_objects": len(database) if database is not None else None,
         "resumed_at": resumes,
     }
     if proc.is_main:
-        logger.info("training %s on %d frames (%s), %d parameters, batch %d x %d steps per epoch, %s, %d process(es)",
+        logger.info("training %s on %d frames (%s), %d parameters, %d epochs of %d steps (batch %d), %s, %d process(es)",
                     config.preset, len(data.frames), data.description.get("asset", "targets"), summary["parameters"],
-                    batch, steps_per_epoch, proc.device, proc.world_size)
+                    epochs, steps_per_epoch, batch, proc.device, proc.world_size)
     started = time.perf_counter()
     previous_seconds = float(sum(h.get("seconds", 0.0) for h in history))
     empty: set[FrameRef] = set()
-    for epoch in range(start_epoch, config.optim.epochs):
+    for epoch in range(start_epoch, epochs):
         record = _run_epoch(net, model, dataset, optimizer, scheduler, scaler, config, proc, epoch, batch, amp, empty)
         history.append(record)
         if proc.is_main:
             logger.info("epoch %d/%d  loss %.4f (heatmap %.4f, offset %.4f, z %.4f, size %.4f, rotation %.4f, "
-                        "velocity %.4f)  lr %.2e  %.1f frames/s  %.1f s", epoch + 1, config.optim.epochs, record["loss"],
+                        "velocity %.4f)  lr %.2e  %.1f frames/s  %.1f s", epoch + 1, epochs, record["loss"],
                         record["heatmap"], record["offset"], record["z"], record["size"], record["rotation"],
                         record["velocity"], record["lr"], record["frames_per_s"], record["seconds"])
             save_checkpoint(ckpt_path, {
@@ -197,12 +198,12 @@ def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, opt
     return record
 
 
-def _optimiser(model: nn.Module, config: TrainingConfig, steps_per_epoch: int) -> tuple[torch.optim.Optimizer, Any]:
+def _optimiser(model: nn.Module, config: TrainingConfig, total_steps: int) -> tuple[torch.optim.Optimizer, Any]:
     o = config.optim
     optimizer = torch.optim.AdamW(model.parameters(), lr=o.lr_max / o.div_factor, betas=(o.momentum_range[0], 0.999),
                                   weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=o.lr_max, total_steps=max(1, o.epochs * steps_per_epoch), pct_start=o.pct_start,
+        optimizer, max_lr=o.lr_max, total_steps=max(1, total_steps), pct_start=o.pct_start,
         div_factor=o.div_factor, base_momentum=min(o.momentum_range), max_momentum=max(o.momentum_range),
         cycle_momentum=True, anneal_strategy="cos")
     return optimizer, scheduler
@@ -252,7 +253,7 @@ def _resumable(path: Path, config: TrainingConfig, frames: dict[str, list[int]],
 def _write_summary(out: Path, summary: dict[str, Any], history: list[dict[str, Any]], seconds: float,
                    empty: set[FrameRef], ckpt: Path, final: bool = False) -> None:
     doc = dict(summary)
-    doc.update({"epochs": history, "epochs_done": len(history), "finished": final and len(history) == summary["config"]["optim"]["epochs"],
+    doc.update({"epochs": history, "epochs_done": len(history), "finished": final and len(history) == summary["epochs_planned"],
                 "seconds": seconds, "frames_without_points": sorted(str(r) for r in empty), "checkpoint": ckpt.name})
     if final:
         doc["checkpoint_sha256"] = file_sha256(ckpt)
