@@ -18,7 +18,7 @@ Command = tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Na
 
 
 def _commands() -> dict[str, Command]:
-    from cm3d_pipeline import ablation, demo, register
+    from cm3d_pipeline import ablation, demo, register, study
     from cm3d_pipeline.evaluation import command as eval_command
     from cm3d_pipeline.exports import command as export_command
     from cm3d_pipeline.importers import command as import_command
@@ -40,6 +40,7 @@ def _commands() -> dict[str, Command]:
                   "train a CenterPoint detector on a box asset of the label store (pseudo-labels or ground truth)"),
         "predict": (training_command.add_predict_arguments, training_command.run_predict,
                     "run a trained detector over the logs' keyframes and write nuScenes results JSON"),
+        "study": module(study, "regenerate a study through Dagster: label-efficiency (scratch vs pseudo-label pre-training)"),
     }
 
 

@@ -11,7 +11,8 @@ import dagster as dg
 
 from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes
 from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor
-from resources import LabelStoreIOManager, SensorLogStore
+from assets.training import TrainingGraph, build_training_graph, training_chain_sensor
+from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore
 from resources.models import Detector2D, Segmenter
 
 SCENE_ASSETS = [scenes.scene_manifest]
@@ -20,7 +21,11 @@ ROLLUP_ASSETS = [ground_truth.scene_ground_truth, evaluation.pseudo_label_eval, 
 SUMMARY_ASSETS = [evaluation.pseudo_label_eval_all]
 ABLATION_ASSETS = [evaluation.ablation_table]
 CALIBRATION_ASSETS = [calibration.fusion_calibration]
-ALL_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS + ABLATION_ASSETS + CALIBRATION_ASSETS
+LABELING_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS + ABLATION_ASSETS + CALIBRATION_ASSETS
+# The training DAG with the default label budgets (5, 10, 20, 100 %) and one self-training round;
+# `cm3d study` builds its own with build_training_graph(budgets, rounds).
+TRAINING = build_training_graph()
+ALL_ASSETS = LABELING_ASSETS + TRAINING.assets
 
 ingest_job = dg.define_asset_job("ingest_job", selection=dg.AssetSelection.assets(*SCENE_ASSETS),
                                  description="Per scene: read the log's summary into scene_manifest.")
@@ -35,24 +40,36 @@ summary_job = dg.define_asset_job("summary_job", selection=dg.AssetSelection.ass
 
 
 def build_resources(
-    log_dir: str = "", label_root: str = "", detector: Detector2D | None = None, segmenter: Segmenter | None = None
+    log_dir: str = "", label_root: str = "", detector: Detector2D | None = None, segmenter: Segmenter | None = None,
+    training: DetectorTraining | None = None,
 ) -> dict[str, object]:
-    """The resource dict; empty paths mean the $CM3D_HOME defaults, None models the offline defaults."""
+    """The resource dict; empty paths mean the $CM3D_HOME defaults, None models the offline defaults.
+
+    The IO manager and the label_store resource share one root, given here once.
+    """
     return {
         "sensor_logs": SensorLogStore(log_dir=log_dir),
         "io_manager": LabelStoreIOManager(root=label_root),
+        "label_store": LabelStoreRoot(root=label_root),
         "detector": detector or Detector2D(),
         "segmenter": segmenter or Segmenter(),
+        "detector_training": training or DetectorTraining(),
     }
 
 
-defs = dg.Definitions(
-    assets=ALL_ASSETS,
-    jobs=[ingest_job, frames_job, rollup_job, summary_job, ablation_job],
-    sensors=[
-        build_scene_log_sensor(ingest_job),
-        build_scene_frames_sensor(frames_job),
-        build_scene_rollup_sensor(frames_job, rollup_job),
-    ],
-    resources=build_resources(),
-)
+def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, object] | None = None) -> dg.Definitions:
+    """The code location: labeling and training assets, their jobs, sensors and resources."""
+    return dg.Definitions(
+        assets=LABELING_ASSETS + training.assets,
+        jobs=[ingest_job, frames_job, rollup_job, summary_job, ablation_job, *training.jobs.values()],
+        sensors=[
+            build_scene_log_sensor(ingest_job),
+            build_scene_frames_sensor(frames_job),
+            build_scene_rollup_sensor(frames_job, rollup_job),
+            training_chain_sensor(training),
+        ],
+        resources=resources or build_resources(),
+    )
+
+
+defs = build_definitions()

@@ -97,3 +97,65 @@ def run_scenes(
         results.append(SceneRunResult(scene, counts[scene], tuple(r.run_id for r in runs), time.perf_counter() - start))
     materialize(d.SUMMARY_ASSETS, run_config=quiet)
     return results
+
+
+@dataclass(frozen=True)
+class StageRunResult:
+    """One training-chain run."""
+
+    job_name: str
+    partition: str | None
+    run_id: str
+    seconds: float
+
+
+def run_training_chain(
+    instance: dg.DagsterInstance,
+    log_dir: str | Path,
+    label_root: str | Path,
+    graph: Any = None,
+    *,
+    resources: dict[str, object] | None = None,
+    op_config: dict[str, dict[str, Any]] | None = None,
+    log_level: str = "INFO",
+) -> list[StageRunResult]:
+    """Materialize the training chain in order, as training_chain_sensor launches it on a deployment.
+
+    Args:
+        graph: an assets.training.TrainingGraph (default: the code location's).
+        op_config: per asset name, its run config (e.g. {"pretrained_detector": {"epochs": 5}}).
+        resources: overrides on top of the code location's, whose paths are set to log_dir and label_root.
+
+    Raises:
+        dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
+    """
+    from assets.training import CHAIN_TAG, all_frames_range_tags
+    from cm3d_pipeline import definitions as d
+
+    graph = graph or d.TRAINING
+    res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
+    everything = d.LABELING_ASSETS + graph.assets
+    chain = f"local-{int(time.time())}"
+    results = []
+    for stage in graph.stages:
+        names = [a.key.path[-1] for a in stage.assets]
+        config: dict[str, Any] = {"loggers": {"console": {"config": {"log_level": log_level}}}}
+        ops = {n: {"config": op_config[n]} for n in names if op_config and n in op_config}
+        if ops:
+            config["ops"] = ops
+        tags = {CHAIN_TAG: chain, "cm3d/stage": stage.job_name}
+        runs: list[tuple[str | None, dict[str, Any]]]
+        if stage.partitions == "budgets":
+            runs = [(b, {"partition_key": b}) for b in graph.budgets]
+        elif stage.partitions == "frames":
+            runs = [(None, {"tags": {**tags, **all_frames_range_tags(instance)}})]
+        else:
+            runs = [(None, {})]
+        for partition, kwargs in runs:
+            start = time.perf_counter()
+            logger.info("training chain: %s%s", stage.job_name, f" [{partition}]" if partition else "")
+            kwargs.setdefault("tags", tags)
+            result = dg.materialize(everything, selection=list(stage.assets), instance=instance, resources=res,
+                                    run_config=config, **kwargs)
+            results.append(StageRunResult(stage.job_name, partition, result.run_id, time.perf_counter() - start))
+    return results

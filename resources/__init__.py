@@ -1,6 +1,7 @@
-"""Dagster resources of cm3d: the sensor-log store and the label-store IO manager."""
+"""Dagster resources of cm3d: the sensor-log store, the label store (IO manager and root), training settings."""
 
 from resources.label_store import LabelStoreIOManager
 from resources.sensor_logs import SensorLogStore
+from resources.training import DetectorTraining, LabelStoreRoot
 
-__all__ = ["LabelStoreIOManager", "SensorLogStore"]
+__all__ = ["DetectorTraining", "LabelStoreIOManager", "LabelStoreRoot", "SensorLogStore"]

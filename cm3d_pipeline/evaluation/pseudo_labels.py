@@ -35,17 +35,19 @@ def samples_from_manifest(manifest: dict) -> list[SampleRecord]:
 
 
 def evaluate_box_tables(
-    pred: pa.Table, gt: pa.Table, samples: Sequence[SampleRecord], *, protocol: Protocol = "nuscenes"
+    pred: pa.Table, gt: pa.Table, samples: Sequence[SampleRecord], *, protocol: Protocol = "nuscenes",
+    max_range: float | None = None,
 ) -> EvaluationReport:
     """Evaluate predicted boxes against ground truth, both BOX_SCHEMA tables in the global frame.
 
     Every sample is evaluated, with no boxes where a table has none. Ground-truth velocities
-    may be NaN (as in nuScenes); predicted NaN velocities are written as 0.
+    may be NaN (as in nuScenes); predicted NaN velocities are written as 0. `max_range` (metres)
+    also drops boxes farther from the ego, as `cm3d eval --max-range`.
     """
     pred = finite_velocities(pred)
     gt_loaded = parse_ground_truth(boxes_to_ground_truth(gt, samples), source="ground-truth table")
     pred_loaded = parse_predictions(boxes_to_results(pred, samples), source="prediction table")
-    return evaluate(gt_loaded, pred_loaded, protocol=protocol, source="prediction table")
+    return evaluate(gt_loaded, pred_loaded, protocol=protocol, source="prediction table", max_range=max_range)
 
 
 _COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),

@@ -54,7 +54,7 @@ class TrainResult:
 
 
 def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Path, *, init: str | Path | None = None,
-                   device: str = "cpu", restart: bool = False) -> TrainResult:
+                   device: str = "cpu", restart: bool = False, replace_other_run: bool = False) -> TrainResult:
     """Train a CenterPoint on `data`, resuming from `<out_dir>/checkpoint.pt` when it holds this run.
 
     Args:
@@ -65,6 +65,8 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
             classes); ignored when resuming.
         device: "cpu" or "cuda" ("cuda" under torchrun takes the process's local GPU).
         restart: start over even if out_dir holds a checkpoint of this or another run.
+        replace_other_run: start over when out_dir holds another run (other config, frames,
+            targets or init), but resume this run's checkpoint (what a re-materialized asset wants).
 
     Raises:
         TrainingDataError: no frames; CheckpointError: a checkpoint that does not fit.
@@ -79,7 +81,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
             stale.unlink(missing_ok=True)
     frames_json = _frames_json(data.frames)
     digest = data.digest()
-    resume = None if restart or not ckpt_path.exists() else _resumable(ckpt_path, config, frames_json, digest)
+    resume = None if restart else existing_run(out, config, data, init, replace=replace_other_run)
     batch = _effective_batch(config.optim.batch_size, len(data.frames), proc.world_size)
 
     model = build_centerpoint(config, seed=config.optim.seed)
@@ -239,15 +241,30 @@ def _frames_json(frames: list[FrameRef]) -> dict[str, list[int]]:
     return out
 
 
-def _resumable(path: Path, config: TrainingConfig, frames: dict[str, list[int]], digest: str) -> dict[str, Any] | None:
-    """The checkpoint at `path` when it belongs to this run (same config, frames and targets)."""
+def existing_run(out_dir: str | Path, config: TrainingConfig, data: TrainingSet, init: str | Path | None = None, *,
+                 replace: bool = False) -> dict[str, Any] | None:
+    """The checkpoint in `out_dir` when it belongs to this run (same config, frames, targets and init), else None.
+
+    Raises:
+        CheckpointError: the folder holds another run and `replace` is False.
+    """
+    path = Path(out_dir) / CHECKPOINT_NAME
+    if not path.exists():
+        return None
     doc = read_checkpoint(path)
     stored = checkpoint_config(doc, path)
-    if stored != config or doc.get("frames") != frames or doc.get("targets_sha256") != digest:
-        what = ("its config differs" if stored != config else
-                "it was trained on other frames" if doc.get("frames") != frames else "its targets differ")
-        raise CheckpointError(path, f"the run folder holds another run ({what}); choose another --out or pass --restart")
-    return doc
+    init_sha = file_sha256(init) if init is not None else None
+    stored_init = (doc.get("init") or {}).get("sha256")
+    what = ("its config differs" if stored != config else
+            "it was trained on other frames" if doc.get("frames") != _frames_json(data.frames) else
+            "its targets differ" if doc.get("targets_sha256") != data.digest() else
+            "it was initialised from another checkpoint" if stored_init != init_sha else None)
+    if what is None:
+        return doc
+    if replace:
+        logger.info("%s holds another run (%s); training anew", path, what)
+        return None
+    raise CheckpointError(path, f"the run folder holds another run ({what}); choose another --out or pass --restart")
 
 
 def _write_summary(out: Path, summary: dict[str, Any], history: list[dict[str, Any]], seconds: float,

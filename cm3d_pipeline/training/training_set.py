@@ -75,6 +75,11 @@ def build_training_set(log_dir: str | Path, label_root: str | Path, asset: str, 
         chosen = sorted(set(frames))
         if not chosen:
             raise TrainingDataError(f"target asset {asset!r}: no frames were chosen")
+        missing = [str(r) for r in chosen if store.find(asset, r.scene, r.key) is None]
+        if missing:
+            listed = ", ".join(missing[:8]) + (" ..." if len(missing) > 8 else "")
+            raise TrainingDataError(f"target asset {asset!r}: {len(missing)} of the {len(chosen)} frames have no stored boxes "
+                                    f"({listed}); materialize them first")
     targets, stats = load_targets(store, asset, chosen, reader, config.classes, config.data.min_box_points)
     if stats.boxes_used == 0:
         dropped = f"; boxes dropped by class: {dict(stats.dropped_by_class)}" if stats.dropped_by_class else ""

@@ -33,7 +33,12 @@ def test_definitions_load() -> None:
     repo = d.defs.get_repository_def()
     keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
     assert {"scene_manifest", "ground_truth_boxes", "scene_ground_truth"} <= keys
-    assert {s.name for s in repo.sensor_defs} == {"scene_log_sensor", "scene_frames_sensor", "scene_rollup_sensor"}
+    assert {s.name for s in repo.sensor_defs} == {"scene_log_sensor", "scene_frames_sensor", "scene_rollup_sensor", "training_chain_sensor"}
+    # the training DAG's asset and job names are contracts
+    assert {"training_split", "pretrained_detector", "finetuned_detector", "scratch_detector", "detector_predictions",
+            "self_training_labels", "self_trained_detector", "detector_eval"} <= keys
+    assert {"training_job", "pretrain_job", "finetune_job", "self_training_labels_job", "self_train_job",
+            "detector_eval_job"} <= {j.name for j in repo.get_all_jobs()}
 
 
 def test_run_scenes_stores_one_file_per_frame(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:

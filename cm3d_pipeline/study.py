@@ -1,0 +1,167 @@
+"""`cm3d study label-efficiency`: the paper's label-efficiency table, regenerated on synthetic drives.
+
+It generates seeded synthetic scenes, runs the labeling DAG through Dagster as a user would
+(offline backends: the ORACLE 2D detector, i.e. projected ground truth with noise and misses,
+and the preset's segmenter; no offline detector sees the synthetic world's plain shapes), then
+the training chain through Dagster (split, pre-train on fused_pseudo_labels, fine-tune and
+scratch per label budget, self-training rounds, detector_eval), and writes
+`<out>/label_efficiency.json`, `.md` and `.png`. Study presets are data:
+`cm3d_pipeline/data/study_presets/<name>.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from cm3d_pipeline.atomic import atomic_write, atomic_write_json, atomic_write_text
+from cm3d_pipeline.errors import Cm3dError
+
+logger = logging.getLogger(__name__)
+
+
+def preset_names() -> list[str]:
+    folder = resources.files("cm3d_pipeline.data").joinpath("study_presets")
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
+
+
+def load_preset(name: str) -> dict[str, Any]:
+    """A study preset (scene counts, world, backends, detector, schedules, evaluation range)."""
+    if name not in preset_names():
+        raise Cm3dError(f"study preset {name!r} is unknown; available: {', '.join(preset_names())}")
+    doc = json.loads(resources.files("cm3d_pipeline.data").joinpath("study_presets").joinpath(f"{name}.json").read_text())
+    doc.pop("_doc", None)
+    return doc
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
+    p = sub.add_parser("label-efficiency", help="scratch vs pseudo-label pre-training vs self-training at several label budgets",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, type=Path, help="study folder (logs, labels, Dagster instance, results)")
+    p.add_argument("--preset", default="ci", choices=preset_names(), help="ci (<= 15 min on 2 CPU cores, default) or full")
+    p.add_argument("--budgets", default="5,10,20,100", help="label budgets in percent of the train frames (default 5,10,20,100)")
+    p.add_argument("--rounds", type=int, default=1, help="self-training rounds (default 1; 0 = none)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the world, the split, the sampling and the training (default 0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
+    if args.rounds < 0:
+        raise Cm3dError(f"--rounds must be >= 0, got {args.rounds}")
+    doc = run_label_efficiency(args.out, preset=args.preset, budgets=budgets, rounds=args.rounds, seed=args.seed)
+    print(markdown(doc))
+    print(f"written: {args.out / 'label_efficiency.json'}, {args.out / 'label_efficiency.md'}")
+    return 0
+
+
+def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: list[float] | None = None, rounds: int = 1,
+                         seed: int = 0) -> dict[str, Any]:
+    """Run the study into `out_dir` (logs and labels are regenerated) and return the JSON document."""
+    import dagster as dg
+
+    from assets.training import build_training_graph
+    from cm3d_pipeline.labelstore import LabelStore
+    from cm3d_pipeline.local_runs import run_scenes, run_training_chain
+    from cm3d_pipeline.synth import SynthConfig, generate_scenes
+    from cm3d_pipeline.training.report import label_efficiency_png
+    from cm3d_pipeline.training.split import budget_name
+    from resources.models import Detector2D, Segmenter
+    from resources.training import DetectorTraining
+
+    p = load_preset(preset)
+    budgets = budgets or [5.0, 10.0, 20.0, 100.0]
+    started = time.perf_counter()
+    out = Path(out_dir).expanduser().resolve()
+    log_dir, label_dir, home = out / "logs", out / "labels", out / "dagster"
+    for folder in (log_dir, label_dir, home):
+        if folder.exists():
+            shutil.rmtree(folder)
+    home.mkdir(parents=True)
+    (home / "dagster.yaml").touch()
+    timings: dict[str, float] = {}
+
+    synth = SynthConfig().with_overrides(num_keyframes=p["keyframes"], image_width=p["image_width"], image_height=p["image_height"])
+    synth = dataclasses.replace(synth, population=dataclasses.replace(synth.population, placement_radius_m=p["placement_radius_m"]))
+    t = time.perf_counter()
+    generate_scenes(log_dir, p["scenes"], seed=seed, config=synth)
+    timings["generate"] = time.perf_counter() - t
+    logger.info("generated %d scenes in %.0f s", p["scenes"], timings["generate"])
+
+    instance = dg.DagsterInstance.from_config(str(home))
+    labeling = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
+                                       oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
+                "segmenter": Segmenter(backend=p["segmenter"], grabcut_crop_px=128)}
+    t = time.perf_counter()
+    run_scenes(instance, log_dir, label_dir, resources=labeling, log_level="WARNING")
+    timings["labeling"] = time.perf_counter() - t
+    store = LabelStore(label_dir)
+    pseudo = store.read("pseudo_label_eval_all")
+    logger.info("labeled in %.0f s: pseudo-labels mAP %.3f", timings["labeling"], pseudo["mAP"])
+
+    graph = build_training_graph(tuple(budget_name(b) for b in budgets), rounds=rounds)
+    training = DetectorTraining(preset=p["training_preset"], overrides_json=json.dumps({**p["training_overrides"], "optim.seed": seed}))
+    stage = p["stages"]
+    op_config: dict[str, dict[str, Any]] = {
+        "training_split": {"seed": seed, "val_fraction": p["val_fraction"]},
+        "detector_eval": {"max_range": p["eval_max_range_m"]},
+        "pretrained_detector": stage["pretrained_detector"], "finetuned_detector": stage["finetuned_detector"],
+        "scratch_detector": stage["scratch_detector"],
+    }
+    for r in range(1, rounds + 1):
+        op_config["self_trained_detector" if r == 1 else f"self_trained_detector_round_{r}"] = stage["self_trained_detector"]
+    t = time.perf_counter()
+    runs = run_training_chain(instance, log_dir, label_dir, graph, resources={"detector_training": training},
+                              op_config=op_config, log_level="WARNING")
+    timings["training"] = time.perf_counter() - t
+    for run in runs:
+        key = run.job_name + (f"[{run.partition}]" if run.partition else "")
+        timings[key] = run.seconds
+    evaluation = store.read("detector_eval")
+    split = store.read("training_split")
+    doc = {
+        "rows": [{k: row[k] for k in ("budget_pct", "init", "round", "mAP", "NDS", "model", "checkpoint_sha256", "per_class_AP")}
+                 for row in evaluation["rows"]],
+        "zero_shot": {k: evaluation["zero_shot"][k] for k in ("mAP", "NDS", "model")},
+        "preset": preset, "seed": seed, "budgets_pct": budgets, "rounds": rounds,
+        "seconds": time.perf_counter() - started, "stage_seconds": timings,
+        "pseudo_labels": {"mAP": pseudo["mAP"], "NDS": pseudo["NDS"], "detector": "oracle", "segmenter": p["segmenter"]},
+        "split": split["counts"] | {"val_scenes": split["val_scenes"]},
+        "eval_max_range_m": p["eval_max_range_m"] or None, "dagster_home": str(home),
+    }
+    atomic_write_json(out / "label_efficiency.json", doc)
+    png = label_efficiency_png(doc["rows"])
+    atomic_write(out / "label_efficiency.png", lambda tmp: tmp.write_bytes(png))
+    atomic_write_text(out / "label_efficiency.md", markdown(doc) + "\n\n![mAP vs label budget](label_efficiency.png)\n")
+    return doc
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The study's table: one line per budget, scratch vs pre-trained (vs self-trained)."""
+    rounds = int(doc["rounds"])
+    head = "| budget | scratch mAP / NDS | pre-trained + fine-tuned mAP / NDS | gain (mAP points) |"
+    sep = "|---|---|---|---|"
+    if rounds:
+        head += "".join(f" self-trained r{r} mAP / NDS |" for r in range(1, rounds + 1))
+        sep += "---|" * rounds
+    lines = [f"Label efficiency ({doc['preset']} preset, seed {doc['seed']}, {doc['seconds']:.0f} s); validation "
+             f"frames {doc['split']['val']}; pseudo-labels mAP {doc['pseudo_labels']['mAP']:.3f} "
+             f"(2D: {doc['pseudo_labels']['detector']}, masks: {doc['pseudo_labels']['segmenter']}); "
+             f"pre-trained zero-shot mAP {doc['zero_shot']['mAP']:.3f}.", "", head, sep]
+    by = {(r["budget_pct"], r["init"], r["round"]): r for r in doc["rows"]}
+    for b in sorted(doc["budgets_pct"]):
+        s, f = by.get((b, "scratch", 0)), by.get((b, "pseudo_pretrained", 0))
+        cells = [f"{b:g} %", f"{s['mAP']:.3f} / {s['NDS']:.3f}" if s else "", f"{f['mAP']:.3f} / {f['NDS']:.3f}" if f else "",
+                 f"{100 * (f['mAP'] - s['mAP']):+.1f}" if s and f else ""]
+        for r in range(1, rounds + 1):
+            st = by.get((b, "pseudo_pretrained", r))
+            cells.append(f"{st['mAP']:.3f} / {st['NDS']:.3f}" if st else "")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,102 @@
+"""Evaluating trained detectors on validation frames, and the label-efficiency table and plot.
+
+A row is one model: its label budget (percent of the train frames with ground truth), its
+initialisation ("scratch" or "pseudo_pretrained"), its self-training round (0 = none) and the
+nuScenes metrics on the validation frames. The zero-shot pre-trained model is budget 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables
+from cm3d_pipeline.evaluation.runner import EvaluationReport
+from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.training.errors import TrainingDataError
+from cm3d_pipeline.training.frames import FrameReader, FrameRef, check_box_table
+from cm3d_pipeline.training.predict import load_detector, predict_frames
+
+
+def evaluate_checkpoint(checkpoint: str, log_dir: str, label_root: str, frames: Sequence[FrameRef], *,
+                        gt_asset: str = "ground_truth_boxes", max_range: float | None = None,
+                        device: str = "cpu") -> EvaluationReport:
+    """A checkpoint's predictions on `frames` against the stored ground truth of those frames.
+
+    Raises:
+        TrainingDataError: a frame has no stored ground truth (named).
+    """
+    store = LabelStore(label_root)
+    missing = [str(r) for r in frames if store.find(gt_asset, r.scene, r.key) is None]
+    if missing:
+        raise TrainingDataError(f"evaluation: {len(missing)} validation frames have no {gt_asset} ({', '.join(missing[:8])})")
+    detector = load_detector(checkpoint, device)
+    reader = FrameReader(log_dir, detector.config.data, labels=store)
+    try:
+        pred = predict_frames(detector, reader, frames)
+        samples = [reader.sample(r) for r in frames]
+    finally:
+        reader.close()
+    gt = pa.concat_tables([check_box_table(store.read(gt_asset, r.scene, r.key), f"{gt_asset} {r}") for r in frames])
+    return evaluate_box_tables(pa.concat_tables(list(pred.values())), gt, samples, max_range=max_range)
+
+
+def eval_row(model: str, budget_pct: float, init: str, round_: int, report: EvaluationReport, sha256: str) -> dict[str, Any]:
+    """One row of the table (the JSON contract's fields first)."""
+    metrics = report.to_dict()
+    return {"budget_pct": budget_pct, "init": init, "round": round_, "mAP": float(metrics["mAP"]),
+            "NDS": float(metrics["NDS"]), "model": model, "checkpoint_sha256": sha256,
+            "per_class_AP": {c: float(np.mean(list(v.values()))) for c, v in report.metrics.label_aps.items()},
+            "samples": report.num_samples}
+
+
+def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows as a Markdown table, by budget then init then round."""
+    lines = ["| budget | init | round | mAP | NDS | model |", "|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["budget_pct"], r["init"], r["round"])):
+        lines.append(f"| {r['budget_pct']:g} % | {r['init']} | {r['round']} | {r['mAP']:.3f} | {r['NDS']:.3f} | {r['model']} |")
+    return "\n".join(lines)
+
+
+_SERIES = (("scratch", 0, (214, 39, 40)), ("pseudo_pretrained", 0, (31, 119, 180)), ("pseudo_pretrained", 1, (44, 160, 44)),
+           ("pseudo_pretrained", 2, (148, 103, 189)), ("pseudo_pretrained", 3, (140, 86, 75)))
+
+
+def label_efficiency_png(rows: Sequence[dict[str, Any]], size: tuple[int, int] = (560, 360)) -> bytes:
+    """PNG: mAP against label budget (log x axis), one line each for scratch, pre-trained, self-trained."""
+    width, height = size
+    left, right, top, bottom = 55, 170, 20, 45
+    img = np.full((height, width, 3), 255, np.uint8)
+    x0, y0, x1, y1 = left, height - bottom, width - right, top
+    budgets = sorted({r["budget_pct"] for r in rows if r["budget_pct"] > 0}) or [100.0]
+    lo, hi = np.log10(min(budgets)), np.log10(max(budgets))
+    span = hi - lo or 1.0
+    top_map = max([r["mAP"] for r in rows] + [0.05]) * 1.1
+
+    def px(b: float, m: float) -> tuple[int, int]:
+        return (int(x0 + (np.log10(b) - lo) / span * (x1 - x0)), int(y0 - m / top_map * (y0 - y1)))
+
+    cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
+    for b in budgets:
+        cv2.putText(img, f"{b:g}%", (px(b, 0)[0] - 12, y0 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    for m in np.linspace(0, top_map, 5):
+        cv2.putText(img, f"{m:.3f}", (8, px(budgets[0], m)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.putText(img, "label budget (% of train frames)", (x0 + 40, height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, "val mAP", (x0 + 4, y1 + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    legend = 0
+    for init, round_, colour in _SERIES:
+        pts = sorted((r["budget_pct"], r["mAP"]) for r in rows if r["init"] == init and r["round"] == round_ and r["budget_pct"] > 0)
+        if not pts:
+            continue
+        poly = np.array([px(b, m) for b, m in pts], np.int32)
+        cv2.polylines(img, [poly], False, colour, 2, cv2.LINE_AA)
+        for p in poly:
+            cv2.circle(img, tuple(int(v) for v in p), 3, colour, -1)
+        name = f"self-trained r{round_}" if round_ else {"scratch": "scratch", "pseudo_pretrained": "pre-trained"}[init]
+        cv2.putText(img, name, (x1 + 8, y1 + 14 + 16 * legend), cv2.FONT_HERSHEY_SIMPLEX, 0.42, colour, 1, cv2.LINE_AA)
+        legend += 1
+    ok, png = cv2.imencode(".png", img[:, :, ::-1])
+    return png.tobytes()

@@ -1,0 +1,98 @@
+"""Training a model as a pipeline stage: validate, train (in-process or under torchrun), publish.
+
+`train_model` is what every model asset calls. It validates the training set first (so bad
+input fails before any training), trains into a run folder (resuming that run after a crash,
+starting over when the folder holds another run), then copies the final checkpoint to a
+content-addressed file `<artifacts>/<sha256>.pt` that is never overwritten, and returns a
+record of what was trained on what: the lineage a model asset stores.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from cm3d_pipeline.atomic import atomic_write, atomic_write_json
+from cm3d_pipeline.training.checkpoint import file_sha256
+from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.errors import TrainingDataError
+from cm3d_pipeline.training.frames import FrameRef
+from cm3d_pipeline.training.split import frames_to_json
+from cm3d_pipeline.training.trainer import CHECKPOINT_NAME, SUMMARY_NAME, existing_run, train_detector
+from cm3d_pipeline.training.training_set import build_training_set
+
+logger = logging.getLogger(__name__)
+
+
+def train_model(
+    config: TrainingConfig, *, log_dir: str | Path, label_root: str | Path, targets: str, frames: Sequence[FrameRef],
+    run_dir: str | Path, artifact_dir: str | Path, init: dict[str, Any] | None = None, device: str = "cpu",
+    nproc: int = 1,
+) -> dict[str, Any]:
+    """Train on `targets` over exactly `frames`; return the model record.
+
+    Args:
+        config: the full training config.
+        targets: the per-frame box asset to learn.
+        run_dir: where the run's checkpoint.pt and train.json live (resumable).
+        artifact_dir: where published checkpoints go, by content hash.
+        init: the record of a model to initialise from (its "checkpoint" and "sha256"), or None.
+        nproc: > 1 trains under torchrun with that many processes (rank 0 writes).
+
+    Raises:
+        TrainingDataError / CheckpointError: bad frames, targets or init, before any training.
+    """
+    run_dir = Path(run_dir)
+    data = build_training_set(log_dir, label_root, targets, config, frames=frames)
+    init_path = Path(init["checkpoint"]) if init else None
+    if init_path is not None and not init_path.is_file():
+        raise TrainingDataError(f"init checkpoint {init_path} (sha256 {init['sha256'][:12]}) is missing; materialize it again")
+    if nproc > 1:
+        if existing_run(run_dir, config, data, init_path, replace=True) is None and run_dir.exists():
+            shutil.rmtree(run_dir)
+        _train_under_torchrun(config, data.frames, log_dir, label_root, targets, run_dir, init_path, device, nproc)
+    else:
+        train_detector(config, data, run_dir, init=init_path, device=device, replace_other_run=True)
+    summary = json.loads((run_dir / SUMMARY_NAME).read_text())
+    sha = file_sha256(run_dir / CHECKPOINT_NAME)
+    published = Path(artifact_dir) / f"{sha}.pt"
+    if not published.exists():
+        atomic_write(published, lambda tmp: shutil.copyfile(run_dir / CHECKPOINT_NAME, tmp))
+    last = summary["epochs"][-1] if summary["epochs"] else {}
+    return {
+        "checkpoint": str(published), "sha256": sha, "run_dir": str(run_dir), "preset": config.preset,
+        "classes": list(config.classes), "targets": {"asset": targets, "sha256": summary["targets_sha256"],
+                                                      "boxes_used": summary["targets"].get("boxes_used")},
+        "frames": frames_to_json(data.frames), "num_frames": len(data.frames),
+        "init": {"checkpoint": str(init_path), "sha256": init["sha256"]} if init else None,
+        "epochs": summary["epochs_done"], "final_loss": last.get("loss"), "seconds": summary["seconds"],
+        "world_size": summary["world_size"], "device": summary["device"], "config": config.to_dict(),
+    }
+
+
+def _train_under_torchrun(config: TrainingConfig, frames: Sequence[FrameRef], log_dir: str | Path, label_root: str | Path,
+                          targets: str, run_dir: Path, init: Path | None, device: str, nproc: int) -> None:
+    """`cm3d train --nproc N` over the same config and frames, as a subprocess; raises on failure."""
+    from cm3d_pipeline.training.command import ARGV_ENV
+
+    inputs = run_dir.parent / f".{run_dir.name}.inputs"
+    atomic_write_json(inputs / "config.json", config.to_dict())
+    atomic_write_json(inputs / "frames.json", frames_to_json(frames))
+    argv = ["train", "--config", str(inputs / "config.json"), "--frames", str(inputs / "frames.json"), "--logs", str(log_dir),
+            "--labels", str(label_root), "--targets", targets, "--out", str(run_dir), "--device", device,
+            "--copy-paste", "on" if config.augment.copy_paste else "off"]
+    if init is not None:
+        argv += ["--init", str(init)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "cm3d_pipeline.training.command"]
+    logger.info("training under torchrun with %d processes: cm3d %s", nproc, " ".join(argv))
+    done = subprocess.run(cmd, env=dict(os.environ, **{ARGV_ENV: json.dumps(argv)}), capture_output=True, text=True)
+    if done.returncode != 0:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-5:]
+        raise TrainingDataError(f"torchrun training of {targets} into {run_dir} failed (exit {done.returncode}): {' | '.join(tail)}")
