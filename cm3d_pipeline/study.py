@@ -46,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("label-efficiency", help="scratch vs pseudo-label pre-training vs self-training at several label budgets",
                        description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, type=Path, help="study folder (logs, labels, Dagster instance, results)")
-    p.add_argument("--preset", default="ci", choices=preset_names(), help="ci (<= 15 min on 2 CPU cores, default) or full")
+    p.add_argument("--preset", default="ci", choices=preset_names(),
+                   help="ci (<= 15 min on 2 CPU cores, default), full (about an hour), smoke (the tests' one-minute run)")
     p.add_argument("--budgets", default="5,10,20,100", help="label budgets in percent of the train frames (default 5,10,20,100)")
     p.add_argument("--rounds", type=int, default=1, help="self-training rounds (default 1; 0 = none)")
     p.add_argument("--seed", type=int, default=0, help="seeds the world, the split, the sampling and the training (default 0)")
