@@ -151,3 +151,18 @@ def test_two_gloo_processes_follow_the_single_process_loss_curve(train_root: Pat
     assert len(curve_one) == len(curve_two) == 6
     assert curve_two[0] == pytest.approx(curve_one[0], rel=1e-6)  # same weights, same frames, same normalisation
     assert curve_two == pytest.approx(curve_one, rel=2e-3)  # float sums in another order drift only slowly
+
+
+def test_train_model_under_torchrun_publishes_the_checkpoint(train_root: Path, tmp_path: Path) -> None:
+    """The model stages' nproc > 1 path: cm3d train under torchrun (2 gloo processes), then the record."""
+    from cm3d_pipeline.training.frames import FrameRef
+    from cm3d_pipeline.training.runs import train_model
+
+    config = tiny(**SMALL, **{"optim.epochs": 1})
+    frames = [FrameRef("synth-0000", i) for i in range(3)] + [FrameRef("synth-0001", 0)]
+    record = train_model(config, log_dir=train_root / "logs", label_root=train_root / "labels", targets="ground_truth_boxes",
+                         frames=frames, run_dir=tmp_path / "run", artifact_dir=tmp_path / "ckpts", nproc=2)
+    assert record["world_size"] == 2 and record["num_frames"] == 4
+    assert record["frames"] == {"synth-0000": [0, 1, 2], "synth-0001": [0]}
+    assert Path(record["checkpoint"]) == tmp_path / "ckpts" / f"{record['sha256']}.pt"
+    assert read_checkpoint(record["checkpoint"])["epoch"] == 1
