@@ -12,7 +12,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import dagster as dg
 
@@ -118,6 +118,8 @@ def run_training_chain(
     resources: dict[str, object] | None = None,
     op_config: dict[str, dict[str, Any]] | None = None,
     log_level: str = "INFO",
+    skip_materialized: bool = False,
+    on_run: Callable[[StageRunResult], None] | None = None,
 ) -> list[StageRunResult]:
     """Materialize the training chain in order, as training_chain_sensor launches it on a deployment.
 
@@ -125,6 +127,9 @@ def run_training_chain(
         graph: an assets.training.TrainingGraph (default: the code location's).
         op_config: per asset name, its run config (e.g. {"pretrained_detector": {"epochs": 5}}).
         resources: overrides on top of the code location's, whose paths are set to log_dir and label_root.
+        skip_materialized: resume a chain that was stopped: skip each run whose assets already have a
+            materialization for all its partitions (a stopped training run resumes from its checkpoint).
+        on_run: called after each run (e.g. to record progress).
 
     Raises:
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
@@ -152,10 +157,26 @@ def run_training_chain(
         else:
             runs = [(None, {})]
         for partition, kwargs in runs:
+            if skip_materialized and all(_materialized(instance, a, partition) for a in stage.assets):
+                logger.info("training chain: %s%s is materialized, skipped", stage.job_name, f" [{partition}]" if partition else "")
+                continue
             start = time.perf_counter()
             logger.info("training chain: %s%s", stage.job_name, f" [{partition}]" if partition else "")
             kwargs.setdefault("tags", tags)
             result = dg.materialize(everything, selection=list(stage.assets), instance=instance, resources=res,
                                     run_config=config, **kwargs)
             results.append(StageRunResult(stage.job_name, partition, result.run_id, time.perf_counter() - start))
+            if on_run is not None:
+                on_run(results[-1])
     return results
+
+
+def _materialized(instance: dg.DagsterInstance, asset: dg.AssetsDefinition, partition: str | None) -> bool:
+    """Whether `asset` has a materialization for `partition`, or for every partition it has (partition None)."""
+    key = asset.key
+    if asset.partitions_def is None:
+        return instance.get_latest_materialization_event(key) is not None
+    done = instance.get_materialized_partitions(key)
+    if partition is not None:
+        return partition in done
+    return set(asset.partitions_def.get_partition_keys(dynamic_partitions_store=instance)) <= done

@@ -51,26 +51,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--budgets", default="5,10,20,100", help="label budgets in percent of the train frames (default 5,10,20,100)")
     p.add_argument("--rounds", type=int, default=1, help="self-training rounds (default 1; 0 = none)")
     p.add_argument("--seed", type=int, default=0, help="seeds the world, the split, the sampling and the training (default 0)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a stopped study in --out (same preset, budgets, rounds and seed): finished stages are "
+                        "kept, a stopped training run resumes from its checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
     budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
     if args.rounds < 0:
         raise Cm3dError(f"--rounds must be >= 0, got {args.rounds}")
-    doc = run_label_efficiency(args.out, preset=args.preset, budgets=budgets, rounds=args.rounds, seed=args.seed)
+    doc = run_label_efficiency(args.out, preset=args.preset, budgets=budgets, rounds=args.rounds, seed=args.seed,
+                               resume=args.resume)
     print(markdown(doc))
     print(f"written: {args.out / 'label_efficiency.json'}, {args.out / 'label_efficiency.md'}")
     return 0
 
 
+STATE_NAME = "study.json"
+
+
+def _study_state(out: Path, params: dict[str, Any], resume: bool) -> dict[str, Any]:
+    """The study's progress file: its parameters, the steps done and their seconds (fresh unless resuming)."""
+    path = out / STATE_NAME
+    if not resume:
+        return {"params": params, "completed": [], "stage_seconds": {}, "elapsed_s": 0.0}
+    if not path.is_file():
+        raise Cm3dError(f"nothing to resume in {out}: no {STATE_NAME}; run the study without --resume")
+    state = json.loads(path.read_text())
+    for name, value in params.items():
+        if state["params"].get(name) != value:
+            raise Cm3dError(f"{path}: the stopped study has {name} {state['params'].get(name)!r}, not {value!r}; "
+                            f"resume it with the same options or start over without --resume")
+    return state
+
+
 def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: list[float] | None = None, rounds: int = 1,
-                         seed: int = 0) -> dict[str, Any]:
-    """Run the study into `out_dir` (logs and labels are regenerated) and return the JSON document."""
+                         seed: int = 0, resume: bool = False) -> dict[str, Any]:
+    """Run the study into `out_dir` and return the JSON document.
+
+    Without `resume` the folder's logs, labels and Dagster instance are regenerated; with it, the
+    steps `<out>/study.json` records as done are kept and the training chain skips what is materialized.
+    """
     import dagster as dg
 
     from assets.training import build_training_graph
     from cm3d_pipeline.labelstore import LabelStore
-    from cm3d_pipeline.local_runs import run_scenes, run_training_chain
+    from cm3d_pipeline.local_runs import StageRunResult, run_scenes, run_training_chain
     from cm3d_pipeline.synth import SynthConfig, generate_scenes
     from cm3d_pipeline.training.report import label_efficiency_png
     from cm3d_pipeline.training.split import budget_name
@@ -82,27 +108,42 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
     started = time.perf_counter()
     out = Path(out_dir).expanduser().resolve()
     log_dir, label_dir, home = out / "logs", out / "labels", out / "dagster"
-    for folder in (log_dir, label_dir, home):
-        if folder.exists():
-            shutil.rmtree(folder)
-    home.mkdir(parents=True)
-    (home / "dagster.yaml").touch()
-    timings: dict[str, float] = {}
+    state = _study_state(out, {"preset": preset, "budgets_pct": budgets, "rounds": rounds, "seed": seed}, resume)
+    elapsed_before = float(state["elapsed_s"])
+    timings: dict[str, float] = state["stage_seconds"]
 
-    synth = SynthConfig().with_overrides(num_keyframes=p["keyframes"], image_width=p["image_width"], image_height=p["image_height"])
-    synth = dataclasses.replace(synth, population=dataclasses.replace(synth.population, placement_radius_m=p["placement_radius_m"]))
-    t = time.perf_counter()
-    generate_scenes(log_dir, p["scenes"], seed=seed, config=synth)
-    timings["generate"] = time.perf_counter() - t
-    logger.info("generated %d scenes in %.0f s", p["scenes"], timings["generate"])
+    def done(step: str, seconds: float) -> None:
+        timings[step] = seconds
+        state["completed"] = sorted(set(state["completed"]) | {step})
+        state["elapsed_s"] = elapsed_before + time.perf_counter() - started
+        atomic_write_json(out / STATE_NAME, state)
+
+    if not resume:
+        for folder in (log_dir, label_dir, home):
+            if folder.exists():
+                shutil.rmtree(folder)
+        home.mkdir(parents=True)
+        (home / "dagster.yaml").touch()
+        atomic_write_json(out / STATE_NAME, state)
+    else:
+        logger.info("resuming the study in %s: done %s", out, ", ".join(state["completed"]) or "nothing")
+
+    if "generate" not in state["completed"]:
+        synth = SynthConfig().with_overrides(num_keyframes=p["keyframes"], image_width=p["image_width"], image_height=p["image_height"])
+        synth = dataclasses.replace(synth, population=dataclasses.replace(synth.population, placement_radius_m=p["placement_radius_m"]))
+        t = time.perf_counter()
+        generate_scenes(log_dir, p["scenes"], seed=seed, config=synth)
+        done("generate", time.perf_counter() - t)
+        logger.info("generated %d scenes in %.0f s", p["scenes"], timings["generate"])
 
     instance = dg.DagsterInstance.from_config(str(home))
-    labeling = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
-                                       oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
-                "segmenter": Segmenter(backend=p["segmenter"], grabcut_crop_px=128)}
-    t = time.perf_counter()
-    run_scenes(instance, log_dir, label_dir, resources=labeling, log_level="WARNING")
-    timings["labeling"] = time.perf_counter() - t
+    if "labeling" not in state["completed"]:
+        labeling = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
+                                           oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
+                    "segmenter": Segmenter(backend=p["segmenter"], grabcut_crop_px=128)}
+        t = time.perf_counter()
+        run_scenes(instance, log_dir, label_dir, resources=labeling, log_level="WARNING")
+        done("labeling", time.perf_counter() - t)
     store = LabelStore(label_dir)
     pseudo = store.read("pseudo_label_eval_all")
     logger.info("labeled in %.0f s: pseudo-labels mAP %.3f", timings["labeling"], pseudo["mAP"])
@@ -118,13 +159,13 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
     }
     for r in range(1, rounds + 1):
         op_config["self_trained_detector" if r == 1 else f"self_trained_detector_round_{r}"] = stage["self_trained_detector"]
-    t = time.perf_counter()
-    runs = run_training_chain(instance, log_dir, label_dir, graph, resources={"detector_training": training},
-                              op_config=op_config, log_level="WARNING")
-    timings["training"] = time.perf_counter() - t
-    for run in runs:
-        key = run.job_name + (f"[{run.partition}]" if run.partition else "")
-        timings[key] = run.seconds
+
+    def stage_done(run: StageRunResult) -> None:
+        done(run.job_name + (f"[{run.partition}]" if run.partition else ""), run.seconds)
+
+    run_training_chain(instance, log_dir, label_dir, graph, resources={"detector_training": training}, op_config=op_config,
+                       log_level="WARNING", skip_materialized=resume, on_run=stage_done)
+    timings["training"] = sum(v for k, v in timings.items() if k not in ("generate", "labeling", "training"))
     evaluation = store.read("detector_eval")
     split = store.read("training_split")
     doc = {
@@ -132,7 +173,7 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
                  for row in evaluation["rows"]],
         "zero_shot": {k: evaluation["zero_shot"][k] for k in ("mAP", "NDS", "model")},
         "preset": preset, "seed": seed, "budgets_pct": budgets, "rounds": rounds,
-        "seconds": time.perf_counter() - started, "stage_seconds": timings,
+        "seconds": elapsed_before + time.perf_counter() - started, "stage_seconds": timings, "resumed": resume,
         "pseudo_labels": {"mAP": pseudo["mAP"], "NDS": pseudo["NDS"], "detector": "oracle", "segmenter": p["segmenter"]},
         "split": split["counts"] | {"val_scenes": split["val_scenes"]},
         "eval_max_range_m": p["eval_max_range_m"] or None, "dagster_home": str(home),

@@ -14,11 +14,49 @@ def _rows(doc: dict) -> dict:
     return {(r["budget_pct"], r["init"], r["round"]): r for r in doc["rows"]}
 
 
-def test_smoke_study_writes_the_table_through_dagster(tmp_path: Path) -> None:
+class _Stopped(Exception):
+    pass
+
+
+def test_smoke_study_stopped_and_resumed_writes_the_table_through_dagster(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The study stops after its first fine-tuning run; --resume keeps what was done and finishes the table."""
+    import dagster as dg
+
+    from cm3d_pipeline import local_runs
+
     out = tmp_path / "study"
-    assert cli.main(["study", "label-efficiency", "--out", str(out), "--preset", "smoke", "--budgets", "50,100"]) == 0
+    argv = ["study", "label-efficiency", "--out", str(out), "--preset", "smoke", "--budgets", "50,100"]
+    assert cli.main(argv + ["--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+    chain = local_runs.run_training_chain
+
+    def stopping_chain(*args, on_run, **kwargs):
+        def stop_after_first_finetune(run):
+            on_run(run)
+            if run.job_name == "finetune_job":
+                raise _Stopped(run.partition)
+        return chain(*args, on_run=stop_after_first_finetune, **kwargs)
+
+    monkeypatch.setattr(local_runs, "run_training_chain", stopping_chain)
+    with pytest.raises(_Stopped):
+        cli.main(argv)
+    monkeypatch.setattr(local_runs, "run_training_chain", chain)
+    state = json.loads((out / "study.json").read_text())
+    assert set(state["completed"]) == {"generate", "labeling", "training_job", "finetune_job[50pct]"}
+    assert not (out / "label_efficiency.json").exists()
+    capsys.readouterr()
+    assert cli.main(argv + ["--resume", "--seed", "3"]) == 2
+    assert "has seed 0, not 3" in capsys.readouterr().err
+
+    monkeypatch.setattr("cm3d_pipeline.synth.generate_scenes", lambda *a, **k: pytest.fail("resume regenerated the logs"))
+    assert cli.main(argv + ["--resume"]) == 0
     doc = json.loads((out / "label_efficiency.json").read_text())
-    assert doc["preset"] == "smoke" and doc["budgets_pct"] == [50.0, 100.0] and doc["rounds"] == 1 and doc["seconds"] > 0
+    assert doc["preset"] == "smoke" and doc["budgets_pct"] == [50.0, 100.0] and doc["rounds"] == 1 and doc["resumed"]
+    assert doc["seconds"] >= state["elapsed_s"] and doc["stage_seconds"]["labeling"] == state["stage_seconds"]["labeling"]
+    instance = dg.DagsterInstance.from_config(str(out / "dagster"))
+    stage_runs = [r.tags.get("cm3d/stage") for r in instance.get_runs() if "cm3d/stage" in r.tags]
+    assert sorted(stage_runs) == sorted(["training_job", "finetune_job", "finetune_job", "self_training_labels_job",
+                                         "self_train_job", "detector_eval_job"])  # nothing done twice
     rows = _rows(doc)
     assert set(rows) == {(50.0, "scratch", 0), (50.0, "pseudo_pretrained", 0), (100.0, "scratch", 0),
                          (100.0, "pseudo_pretrained", 0), (50.0, "pseudo_pretrained", 1)}
