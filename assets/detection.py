@@ -2,39 +2,59 @@
 
 Both run over all cameras of all requested frames in one run (FRAME_BACKFILL), with the
 detector and segmenter resources loaded once per run. Library: cm3d_pipeline.labeling.
+Overlay PNGs go to the label store (`<labels>/_overlays/<asset>/<scene>/<frame>.png`, path in
+each partition's metadata); only each scene's first frame embeds a small image in the event log.
 """
 
 import dagster as dg
+import numpy as np
 import pyarrow as pa
 
 from assets._frames import frames_by_scene
 from assets.partitions import frame_asset
+from assets.provenance import stage_settings, versioned_output
+from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import PartitionError
 from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
-from cm3d_pipeline.labeling.overlay import counts, overlay_camera, overlay_markdown
+from cm3d_pipeline.labeling.overlay import counts, markdown_image, overlay_camera, overlay_image, png_bytes, thumbnail
 from cm3d_pipeline.labeling.segmenters import segment_frame_detections
+from cm3d_pipeline.scenes import frame_key
 from resources.models import Detector2D, Segmenter
 from resources.sensor_logs import SensorLogStore
+from resources.training import LabelStoreRoot
 
 ORACLE_NOTE = "ORACLE: boxes are projected ground truth (ablation / synthetic demo), not detector output"
 
 
-def _frame_metadata(table: pa.Table, backend: str, blind: tuple[str, ...], oracle: bool, overlay: str | None) -> dict:
+def _frame_metadata(table: pa.Table, backend: str, blind: tuple[str, ...], oracle: bool) -> dict:
     c = counts(table)
     meta = {"boxes": c["boxes"], "boxes_per_class": dg.MetadataValue.json(c["per_class"]),
             "boxes_per_camera": dg.MetadataValue.json(c["per_camera"]), "backend": backend,
             "classes_not_detectable": dg.MetadataValue.json(list(blind)), "oracle": oracle}
     if oracle:
         meta["oracle_note"] = ORACLE_NOTE
-    if overlay:
-        meta["overlay"] = dg.MetadataValue.md(overlay)
     return meta
 
 
-@frame_asset("labeling_2d")
+def _overlay_metadata(label_store: LabelStoreRoot, asset: str, scene: str, index: int, image: np.ndarray | None,
+                      table: pa.Table, camera: str | None, *, with_masks: bool, title: str) -> dict:
+    """Write one frame's overlay PNG to the label store; its path, plus a thumbnail on a scene's first frame."""
+    if image is None or camera is None:
+        return {}
+    drawn = overlay_image(image, table, camera, with_masks=with_masks)
+    path = label_store.store.root / "_overlays" / asset / scene / f"{frame_key(index)}.png"
+    atomic_write(path, lambda tmp: tmp.write_bytes(png_bytes(drawn)))
+    meta: dict = {"overlay_path": dg.MetadataValue.path(str(path)), "overlay_camera": camera}
+    if index == 0:
+        meta["overlay"] = dg.MetadataValue.md(markdown_image(thumbnail(drawn), f"{title} ({camera})"))
+    return meta
+
+
+@frame_asset("labeling_2d", code_version="1")
 def camera_detections(
-    context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, detector: Detector2D, scene_manifest: dict[str, dict]
-) -> dict[str, pa.Table]:
+    context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, detector: Detector2D, label_store: LabelStoreRoot,
+    scene_manifest: dict[str, dict],
+) -> dg.Output:
     """2D boxes of every camera of each keyframe (DETECTION_SCHEMA), stored-image pixels."""
     model = detector.get()
     out: dict[str, pa.Table] = {}
@@ -45,18 +65,20 @@ def camera_detections(
                 out[key] = tables[index]
                 cam = overlay_camera(out[key])
                 image = camera_views(log, index, [cam])[0].image if cam else None
-                overlay = overlay_markdown(image, out[key], cam, with_masks=False, title=f"{model.name} boxes") if cam else None
-                context.add_asset_metadata(_frame_metadata(out[key], model.name, model.blind_classes, model.is_oracle, overlay),
-                                           partition_key=key)
-    return out
+                meta = _frame_metadata(out[key], model.name, model.blind_classes, model.is_oracle)
+                meta.update(_overlay_metadata(label_store, "camera_detections", scene, index, image, out[key], cam,
+                                              with_masks=False, title=f"{model.name} boxes"))
+                context.add_asset_metadata(meta, partition_key=key)
+    return versioned_output(context, out, stage_settings("camera_detections", {"detector": detector}))
 
 
-@frame_asset("labeling_2d", camera_detections=dg.AssetIn())
+@frame_asset("labeling_2d", code_version="2", camera_detections=dg.AssetIn())
 def camera_masks(
-    context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, segmenter: Segmenter,
+    context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, segmenter: Segmenter, label_store: LabelStoreRoot,
     scene_manifest: dict[str, dict], camera_detections: dict[str, pa.Table],
-) -> dict[str, pa.Table]:
-    """One eroded instance mask per 2D box (MASK_SCHEMA, run-length encoded at the image size)."""
+) -> dg.Output:
+    """One instance mask per 2D box as the segmenter gives it (MASK_SCHEMA, run-length encoded at
+    the image size); the lifting stage erodes it (LiftConfig.erode_masks), the one erosion."""
     model = segmenter.get()
     out: dict[str, pa.Table] = {}
     for scene, frames in frames_by_scene(context, scene_manifest).items():
@@ -64,15 +86,14 @@ def camera_masks(
             for key, index in frames:
                 if key not in camera_detections:
                     raise PartitionError(key, "camera_detections is not materialized for this frame; materialize it first")
-                table, images = segment_frame_detections(log, index, camera_detections[key], model,
-                                                         erosion_iterations=segmenter.erosion_iterations,
-                                                         erosion_kernel_px=segmenter.erosion_kernel_px)
+                table, images = segment_frame_detections(log, index, camera_detections[key], model)
                 out[key] = table
                 cam = overlay_camera(table)
-                overlay = overlay_markdown(images[cam][0], table, cam, with_masks=True, title=f"{model.name} masks") if cam else None
                 sources = sorted(set(table.column("source").to_pylist()))
-                meta = _frame_metadata(table, model.name, (), "oracle" in sources, overlay)
+                meta = _frame_metadata(table, model.name, (), "oracle" in sources)
                 meta.update({"detector": ", ".join(sources), "mask_pixels": int(sum(table.column("mask_area").to_pylist()))})
                 del meta["classes_not_detectable"]
+                meta.update(_overlay_metadata(label_store, "camera_masks", scene, index, images[cam][0] if cam else None,
+                                              table, cam, with_masks=True, title=f"{model.name} masks"))
                 context.add_asset_metadata(meta, partition_key=key)
-    return out
+    return versioned_output(context, out, stage_settings("camera_masks", {"segmenter": segmenter}))

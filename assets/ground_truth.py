@@ -7,13 +7,14 @@ import pyarrow as pa
 
 from assets._frames import frames_by_scene, scene_boxes
 from assets.partitions import SCENE_OF_FRAME, SCENES, frame_asset
+from assets.provenance import versioned_output
 from cm3d_pipeline.boxes import empty_boxes
 from resources.sensor_logs import SensorLogStore
 
-@frame_asset("ground_truth")
+@frame_asset("ground_truth", code_version="1")
 def ground_truth_boxes(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, scene_manifest: dict[str, dict]
-) -> dict[str, pa.Table]:
+) -> dg.Output:
     """Ground-truth boxes of each keyframe (global frame, BOX_SCHEMA); empty where a log has none."""
     out: dict[str, pa.Table] = {}
     for scene, frames in frames_by_scene(context, scene_manifest).items():
@@ -26,7 +27,7 @@ def ground_truth_boxes(
         "frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
         "boxes_per_class": dg.MetadataValue.json(dict(sorted(counts.items()))),
     })
-    return out
+    return versioned_output(context, out, {})
 
 @dg.asset(
     partitions_def=SCENES,

@@ -2,12 +2,11 @@
 
 Per-frame assets (FRAMES partitions; one run per scene covers its frames). Each loads its
 inputs, calls one library function per frame, and attaches counts, heading sources and the
-reasons for empty outputs as metadata. Parameters come from `LabelingRunConfig`: a JSON object
-of dotted overrides of `cm3d_pipeline.labeling.config.LabelingConfig`, e.g.
-'{"lift.compensate_medoid": false}', so every ablation row is a run config.
+reasons for empty outputs as metadata. Parameters come from the one `labeling` resource
+(resources.labeling.LabelingSettings: dotted overrides of LabelingConfig), so one run cannot mix
+settings; each output records its settings digest and a data version (assets.provenance).
 """
 
-import json
 from collections import Counter
 
 import dagster as dg
@@ -16,35 +15,28 @@ import pyarrow as pa
 
 from assets._frames import frames_by_scene
 from assets.partitions import frame_asset
+from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
-from cm3d_pipeline.labeling.config import LabelingConfig
 from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, load_calibration
 from cm3d_pipeline.labeling.lanes import LaneIndex
 from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame
 from cm3d_pipeline.labeling.nms3d import nms_3d
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labeling.records import MASK_SCHEMA
+from resources.labeling import LabelingSettings
 from resources.sensor_logs import SensorLogStore
+from resources.training import LabelStoreRoot
 
 GROUP = "labeling_3d"
 
 
-class LabelingRunConfig(dg.Config):
-    """Run config of the 3D stages: dotted overrides of LabelingConfig as a JSON object."""
-
-    overrides_json: str = "{}"
-
-    def labeling(self) -> LabelingConfig:
-        return LabelingConfig().with_overrides(**json.loads(self.overrides_json or "{}"))
-
-
-@frame_asset(GROUP)
-def lidar_sweeps(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
-                 scene_manifest: dict[str, dict]) -> dict[str, np.ndarray]:
+@frame_asset(GROUP, code_version="1")
+def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
+                 scene_manifest: dict[str, dict]) -> dg.Output:
     """Accumulated sweeps per keyframe: (N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s."""
-    cfg = config.labeling().sweeps
+    cfg = labeling.config().sweeps
     out: dict[str, np.ndarray] = {}
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
@@ -54,15 +46,15 @@ def lidar_sweeps(context: dg.AssetExecutionContext, config: LabelingRunConfig, s
     sizes = [len(v) for v in out.values()]
     context.add_output_metadata({"frames": len(out), "points_mean": float(np.mean(sizes)) if sizes else 0.0,
                                  "sweeps": cfg.effective_num_sweeps, "direction": cfg.direction, "frame": "keyframe LiDAR"})
-    return out
+    return versioned_output(context, out, stage_settings("lidar_sweeps", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
-def frame_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
+@frame_asset(GROUP, code_version="2", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
+def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
                   scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray],
-                  camera_masks: dict[str, pa.Table]) -> dict[str, pa.Table]:
+                  camera_masks: dict[str, pa.Table]) -> dg.Output:
     """Masks lifted to cuboids per keyframe (BOX_SCHEMA, global frame), lane index built once per scene."""
-    cfg = config.labeling()
+    cfg = labeling.config()
     priors = load_shape_priors(cfg.lift.shape_priors)
     out: dict[str, pa.Table] = {}
     reasons: Counter = Counter()
@@ -83,24 +75,24 @@ def frame_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, 
         "heading_sources": dg.MetadataValue.json(dict(sources)), "reasons": dg.MetadataValue.json(dict(reasons)),
         "shape_priors": priors.name, "config": dg.MetadataValue.json(cfg.lift.__dict__ | {"lane_heading_classes": list(cfg.lift.lane_heading_classes)}),
     })
-    return out
+    return versioned_output(context, out, stage_settings("frame_cuboids", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, with_manifest=False)
-def nms_cuboids(context: dg.AssetExecutionContext, config: LabelingRunConfig, frame_cuboids: dict[str, pa.Table]) -> dict[str, pa.Table]:
+@frame_asset(GROUP, code_version="1", with_manifest=False)
+def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, frame_cuboids: dict[str, pa.Table]) -> dg.Output:
     """Frame cuboids after per-class circle NMS across cameras (pass-through when switched off)."""
-    cfg = config.labeling().nms
+    cfg = labeling.config().nms
     out = {k: nms_3d(t, cfg.thresholds_m2) if cfg.enabled else t for k, t in frame_cuboids.items()}
     before, after = sum(t.num_rows for t in frame_cuboids.values()), sum(t.num_rows for t in out.values())
     context.add_output_metadata({"frames": len(out), "boxes_in": before, "boxes_out": after, "enabled": cfg.enabled})
-    return out
+    return versioned_output(context, out, stage_settings("nms_cuboids", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, lidar_sweeps=dg.AssetIn())
-def bev_boxes(context: dg.AssetExecutionContext, config: LabelingRunConfig, sensor_logs: SensorLogStore,
-              scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray]) -> dict[str, pa.Table]:
+@frame_asset(GROUP, code_version="1", lidar_sweeps=dg.AssetIn())
+def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
+              scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray]) -> dg.Output:
     """Class-agnostic LiDAR-only boxes per keyframe (BOX_SCHEMA, global frame, class "object")."""
-    cfg = config.labeling().bev
+    cfg = labeling.config().bev
     out: dict[str, pa.Table] = {}
     reasons: Counter = Counter()
     backend = ""
@@ -114,15 +106,20 @@ def bev_boxes(context: dg.AssetExecutionContext, config: LabelingRunConfig, sens
                 reasons.update([result.reason] if result.reason else [])
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
                                  "backend": backend or cfg.backend, "reasons": dg.MetadataValue.json(dict(reasons))})
-    return out
+    return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, with_manifest=False)
-def fused_pseudo_labels(context: dg.AssetExecutionContext, config: LabelingRunConfig, nms_cuboids: dict[str, pa.Table],
-                        bev_boxes: dict[str, pa.Table]) -> dict[str, pa.Table]:
-    """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global)."""
-    cfg = config.labeling().fusion
-    calibration = load_calibration(cfg.calibration_path) if cfg.calibration_path else ScoreCalibration()
+@frame_asset(GROUP, code_version="2", with_manifest=False, deps=["fusion_calibration"])
+def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSettings, label_store: LabelStoreRoot,
+                        nms_cuboids: dict[str, pa.Table], bev_boxes: dict[str, pa.Table]) -> dg.Output:
+    """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global).
+
+    The LiDAR-only scores are calibrated by the `fusion_calibration` asset when it is materialized
+    (and `fusion.use_calibration` is on), else left as they are: a refit marks this stage stale.
+    """
+    cfg = labeling.config().fusion
+    artifact = label_store.store.find("fusion_calibration") if cfg.use_calibration else None
+    calibration = load_calibration(artifact) if artifact is not None else ScoreCalibration()
     out: dict[str, pa.Table] = {}
     stats: Counter = Counter()
     for key, boxes in nms_cuboids.items():
@@ -132,7 +129,7 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, config: LabelingRunCo
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
                                  "fusion": dg.MetadataValue.json(dict(stats)), "enabled": cfg.enabled,
                                  "calibration": dg.MetadataValue.json(calibration.to_dict())})
-    return out
+    return versioned_output(context, out, stage_settings("fused_pseudo_labels", {"labeling": labeling}))
 
 
 LIFTING_ASSETS = [lidar_sweeps, frame_cuboids, nms_cuboids, bev_boxes, fused_pseudo_labels]

@@ -19,6 +19,9 @@ FRAMES = dg.MultiPartitionsDefinition({"scene": SCENES, "frame": FRAME_KEYS})
 # A frame asset's scene-level inputs: all frames of a scene <-> that scene.
 SCENE_OF_FRAME = dg.MultiToSingleDimensionPartitionMapping(partition_dimension_name="scene")
 
+# Every per-frame labeling stage carries this tag: `dagster asset materialize --select "tag:cm3d/frame_stage"`.
+FRAME_STAGE_TAG = "cm3d/frame_stage"
+
 # One run per scene covers all its frames (batched inference, models loaded once).
 FRAME_BACKFILL = dg.BackfillPolicy.single_run()
 
@@ -49,9 +52,14 @@ def missing_frame_keys(existing: list[str], num_frames: int) -> list[str]:
     return [frame_key(i) for i in range(num_frames) if frame_key(i) not in have]
 
 
-def frame_asset(group_name: str, *, with_manifest: bool = True, code_version: str = "1", **ins: dg.AssetIn):
+def frame_asset(group_name: str, *, code_version: str, with_manifest: bool = True, deps: list[str] | None = None,
+                **ins: dg.AssetIn):
     """The decorator of a per-frame asset: FRAMES partitions, one run per scene, and (by default)
-    the scene_manifest of each frame's scene as an input, plus any other inputs."""
+    the scene_manifest of each frame's scene as an input, plus any other inputs and deps.
+
+    `code_version` is required: bump it whenever the stage's output can change
+    (tests/pipeline/test_stage_versions.py fails when an output changes under the same version).
+    """
     manifest = {"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)} if with_manifest else {}
-    return dg.asset(partitions_def=FRAMES, ins={**manifest, **ins}, code_version=code_version, group_name=group_name,
-                    backfill_policy=FRAME_BACKFILL)
+    return dg.asset(partitions_def=FRAMES, ins={**manifest, **ins}, deps=deps, code_version=code_version,
+                    group_name=group_name, backfill_policy=FRAME_BACKFILL, tags={FRAME_STAGE_TAG: ""})

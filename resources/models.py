@@ -121,15 +121,14 @@ DETECTOR_BUILDERS: dict[str, Callable[[Detector2D], DetectorBackend]] = {
 
 
 class Segmenter(dg.ConfigurableResource):
-    """The box-prompted segmenter (default: grabcut, offline) and the mask erosion after it.
+    """The box-prompted segmenter (default: grabcut, offline); masks are stored as it gives them
+    (the lifting stage erodes them once, LiftConfig.erode_masks).
 
     Attributes:
         backend: "grabcut" (OpenCV, offline), "sam" (transformers extra, local weights),
             "box" (the box itself, ablation).
         weights: sam model directory (or hub id where online); unused by grabcut and box.
         device: "auto" (cuda when available), "cpu", "cuda".
-        erosion_iterations: 3x3 erosion passes on each mask (METHOD.md: 1; 0 = none).
-        erosion_kernel_px: side of the square erosion kernel.
         grabcut_crop_px, grabcut_iterations, grabcut_margin, grabcut_min_fill: GrabCutSegmenter.
         sam_boxes_per_batch: boxes per SAM mask-decoder call.
     """
@@ -137,8 +136,6 @@ class Segmenter(dg.ConfigurableResource):
     backend: SegmenterName = "grabcut"
     weights: str = ""
     device: str = "auto"
-    erosion_iterations: int = 1
-    erosion_kernel_px: int = 3
     grabcut_crop_px: int = 256
     grabcut_iterations: int = 3
     grabcut_margin: float = 0.15

@@ -72,10 +72,9 @@ class LiftConfig:
 
     Attributes:
         min_depth_m: points must be farther than this in front of a camera.
-        erode_masks: erode each mask with a square kernel before collecting points. Off by
-            default because the 2D stage already erodes what it stores (Segmenter resource,
-            erosion_iterations=1); the ablation turns the 2D erosion off and switches this one,
-            so that one place erodes and the row needs no re-segmentation.
+        erode_masks: erode each mask with a square kernel before collecting its points (METHOD.md:
+            3x3, once). The one erosion of the pipeline: camera_masks stores the segmenter's masks
+            as they are, so the ablation's "+erosion" row needs no re-segmentation.
         erosion_kernel_px, erosion_iterations: the erosion (3x3, once).
         min_points: masks with fewer points produce no box (reason "too_few_points").
         medoid_max_points: above this many points the medoid is computed on a deterministic
@@ -94,7 +93,7 @@ class LiftConfig:
     """
 
     min_depth_m: float = 2.3
-    erode_masks: bool = False
+    erode_masks: bool = True
     erosion_kernel_px: int = 3
     erosion_iterations: int = 1
     min_points: int = 1
@@ -196,14 +195,15 @@ class FusionConfig:
         match_iou: Hungarian matching on rotated BEV IoU keeps pairs at or above this.
         keep_unmatched_lidar: keep LiDAR-only boxes no CM3D box matched (the paper drops them).
         unmatched_lidar_class: class given to kept unmatched LiDAR-only boxes.
-        calibration_path: JSON file of a fitted ScoreCalibration; "" uses the identity.
+        use_calibration: calibrate the LiDAR-only scores with the `fusion_calibration` asset when
+            it is materialized (a dependency of fused_pseudo_labels, so a refit marks it stale).
     """
 
     enabled: bool = True
     match_iou: float = 0.2
     keep_unmatched_lidar: bool = False
     unmatched_lidar_class: str = "car"
-    calibration_path: str = ""
+    use_calibration: bool = True
 
     def __post_init__(self) -> None:
         _require(0 < self.match_iou <= 1, "fusion.match_iou", self.match_iou, "must be in (0, 1]")

@@ -92,13 +92,27 @@ def overlay_camera(table: pa.Table) -> str | None:
     return PREFERRED_CAMERA if per_camera.get(PREFERRED_CAMERA) else per_camera.most_common(1)[0][0]
 
 
-def overlay_markdown(image: NDArray, table: pa.Table, camera: str, *, with_masks: bool, title: str) -> str:
-    """Markdown with a PNG data URI of one camera's boxes (and masks when `with_masks`)."""
+def overlay_image(image: NDArray, table: pa.Table, camera: str, *, with_masks: bool) -> NDArray:
+    """One camera's image with its boxes (and masks when `with_masks`) drawn, BGR uint8."""
     rows = table.filter(pc.equal(table.column("camera"), camera))
     boxes = np.stack([rows.column(c).to_numpy() for c in ("x1", "y1", "x2", "y2")], axis=1).reshape(-1, 4)
     masks = None
     if with_masks:
         h, w = image.shape[:2]
         masks = np.stack([decode_rle(np.asarray(r), h, w) for r in rows.column("mask_rle").to_pylist()]) if rows.num_rows else None
-    drawn = draw_overlay(image, boxes, rows.column("class").to_pylist(), rows.column("score").to_numpy(), masks)
-    return markdown_image(drawn, f"{title} ({camera}, {rows.num_rows} boxes)")
+    return draw_overlay(image, boxes, rows.column("class").to_pylist(), rows.column("score").to_numpy(), masks)
+
+
+def thumbnail(image: NDArray, max_width: int = 320) -> NDArray:
+    """`image` shrunk to at most `max_width` pixels wide (aspect kept), for embedding in metadata."""
+    h, w = image.shape[:2]
+    if w <= max_width:
+        return image
+    return cv2.resize(image, (max_width, max(1, round(h * max_width / w))), interpolation=cv2.INTER_AREA)
+
+
+def overlay_markdown(image: NDArray, table: pa.Table, camera: str, *, with_masks: bool, title: str) -> str:
+    """Markdown with a PNG data URI of one camera's boxes (and masks when `with_masks`)."""
+    drawn = overlay_image(image, table, camera, with_masks=with_masks)
+    rows = int(pc.sum(pc.equal(table.column("camera"), camera)).as_py() or 0)
+    return markdown_image(drawn, f"{title} ({camera}, {rows} boxes)")

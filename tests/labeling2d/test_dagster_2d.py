@@ -11,7 +11,7 @@ from assets.detection import camera_detections, camera_masks
 from assets.partitions import register_scene_partitions, scene_frame_range_tags
 from assets.scenes import scene_manifest
 from cm3d_pipeline.labelstore import LabelStore
-from resources import LabelStoreIOManager, SensorLogStore
+from resources import LabelStoreIOManager, LabelStoreRoot, SensorLogStore
 from resources.models import Detector2D, Segmenter
 
 SCENE = "scene-0061"
@@ -27,7 +27,7 @@ def _materialize(logs: Path, labels: Path, detector: Detector2D, segmenter: Segm
     with dg.instance_for_test() as instance:
         register_scene_partitions(instance, {SCENE: 1})
         resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
-                     "detector": detector, "segmenter": segmenter}
+                     "label_store": LabelStoreRoot(root=str(labels)), "detector": detector, "segmenter": segmenter}
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key=SCENE)
         result = dg.materialize([scene_manifest, camera_detections, camera_masks], selection=[camera_detections, camera_masks],
                                 instance=instance, resources=resources, tags=scene_frame_range_tags(SCENE, 1))
@@ -50,7 +50,11 @@ def test_offline_defaults_materialize_both_assets(nusc_logs: Path, tmp_path: Pat
     assert det_meta["boxes"].value == dets.num_rows
     assert "traffic_cone" in det_meta["classes_not_detectable"].value and not det_meta["oracle"].value
     assert det_meta["boxes_per_camera"].value.get("CAM_FRONT", 0) >= 4
+    # the first frame of a scene embeds a small overlay; every frame's full-size PNG is a file in the label store
     assert "data:image/png;base64," in mask_meta["overlay"].value and "CAM_FRONT" in mask_meta["overlay"].value
+    assert len(mask_meta["overlay"].value) < 120_000
+    overlay = Path(mask_meta["overlay_path"].value)
+    assert overlay.is_file() and overlay.read_bytes()[:4] == b"\x89PNG" and overlay.is_relative_to(tmp_path / "labels")
     assert mask_meta["detector"].value == "coco-ssd"
 
 
@@ -73,6 +77,7 @@ def test_oracle_on_a_synthetic_scene_covers_every_frame_and_camera(tmp_path: Pat
     with dg.instance_for_test() as instance:
         register_scene_partitions(instance, {"synth-0001": 2})
         resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+                     "label_store": LabelStoreRoot(root=str(labels)),
                      "detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_seed=1),
                      "segmenter": Segmenter(grabcut_crop_px=64)}
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-0001")
@@ -89,4 +94,5 @@ def test_oracle_on_a_synthetic_scene_covers_every_frame_and_camera(tmp_path: Pat
         assert masks.num_rows == dets.num_rows and set(masks.column("source").to_pylist()) == {"oracle"}
         meta = per_partition[("camera_detections", f"{frame}|synth-0001")]
         assert meta["boxes"].value == dets.num_rows and meta["oracle"].value
+        assert Path(meta["overlay_path"].value).is_file() and (("overlay" in meta) == (frame == "000"))
         assert per_partition[("camera_masks", f"{frame}|synth-0001")]["oracle"].value

@@ -1,7 +1,6 @@
 """The 3D labeling assets materialize on a synthetic scene with exact masks standing in for the 2D stage."""
 
 
-import json
 import shutil
 from pathlib import Path
 
@@ -14,7 +13,8 @@ from assets.lifting import LIFTING_ASSETS
 from assets.partitions import FRAME_BACKFILL, FRAMES, SCENE_OF_FRAME, register_scene_partitions, scene_frame_range_tags
 from assets.scenes import scene_manifest
 from cm3d_pipeline.labelstore import LabelStore
-from resources import LabelStoreIOManager, SensorLogStore
+from resources import LabelStoreIOManager, LabelStoreRoot, SensorLogStore
+from resources.labeling import LabelingSettings
 from tests.labeling3d._helpers import exact_masks
 
 
@@ -31,12 +31,12 @@ def camera_masks(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore,
 
 
 def _run(logs: Path, labels: Path, instance: dg.DagsterInstance, overrides: dict) -> dg.ExecuteInProcessResult:
-    resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels))}
+    resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+                 "label_store": LabelStoreRoot(root=str(labels)), "labeling": LabelingSettings.from_overrides(overrides)}
     register_scene_partitions(instance, {"synth-3d": 2})
     dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-3d")
     return dg.materialize([scene_manifest, camera_masks, *LIFTING_ASSETS], selection=[camera_masks, *LIFTING_ASSETS],
-                          instance=instance, resources=resources, tags=scene_frame_range_tags("synth-3d", 2),
-                          run_config={"ops": {a.op.name: {"config": {"overrides_json": json.dumps(overrides)}} for a in LIFTING_ASSETS}})
+                          instance=instance, resources=resources, tags=scene_frame_range_tags("synth-3d", 2))
 
 
 def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Path) -> None:
@@ -85,9 +85,13 @@ def test_fusion_calibration_is_fitted_on_held_out_scenes_and_used_by_fusion(tmp_
         artifact = labels / "fusion_calibration" / "all.json"
         calibration = load_calibration(artifact)
         assert calibration.fitted_on == ("synth-0000",) and calibration.num_samples > 0 and calibration.parameter != 1.0
-        # The other scene's fusion uses the artifact through the 3D stages' overrides.
-        run_scenes(instance, logs, labels, scenes=["synth-0001"], resources=models, log_level="WARNING",
-                   labeling_overrides={"fusion.calibration_path": str(artifact)})
+        # fused_pseudo_labels depends on the calibration: re-labelling the other scene uses it ...
+        run_scenes(instance, logs, labels, scenes=["synth-0001"], resources=models, log_level="WARNING")
         event = instance.get_latest_materialization_event(dg.AssetKey("fused_pseudo_labels"))
         used = event.asset_materialization.metadata["calibration"].value
         assert used["fitted_on"] == ["synth-0000"] and used["parameter"] == calibration.parameter
+        # ... unless switched off
+        run_scenes(instance, logs, labels, scenes=["synth-0001"], resources=models, log_level="WARNING",
+                   labeling_overrides={"fusion.use_calibration": False})
+        event = instance.get_latest_materialization_event(dg.AssetKey("fused_pseudo_labels"))
+        assert event.asset_materialization.metadata["calibration"].value["parameter"] == 1.0

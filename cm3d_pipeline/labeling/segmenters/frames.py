@@ -21,15 +21,16 @@ def detection_boxes(table: pa.Table) -> NDArray:
 
 
 def segment_frame_detections(log: SceneLog, index: int, detections: pa.Table, segmenter: SegmenterBackend, *,
-                             erosion_iterations: int = 1, erosion_kernel_px: int = 3) -> tuple[pa.Table, dict[str, tuple[NDArray, NDArray]]]:
+                             erosion_iterations: int = 0, erosion_kernel_px: int = 3) -> tuple[pa.Table, dict[str, tuple[NDArray, NDArray]]]:
     """Masks of one keyframe's detections, in the detections' row order.
 
     Args:
         detections: the keyframe's DETECTION_SCHEMA rows.
-        erosion_iterations, erosion_kernel_px: mask erosion after segmentation (erode_masks).
+        erosion_iterations, erosion_kernel_px: mask erosion after segmentation (erode_masks); the
+            pipeline stores masks uneroded (0) and erodes once when lifting (LiftConfig.erode_masks).
 
     Returns:
-        the MASK_SCHEMA table and, per camera with detections, (image BGR, (N, H, W) eroded
+        the MASK_SCHEMA table and, per camera with detections, (image BGR, (N, H, W)
         masks) for overlays.
 
     Raises:
@@ -57,7 +58,7 @@ def segment_frame_detections(log: SceneLog, index: int, detections: pa.Table, se
 
 
 def segment_keyframes(log: SceneLog, detections: Mapping[int, pa.Table], segmenter: SegmenterBackend, *,
-                      erosion_iterations: int = 1, erosion_kernel_px: int = 3) -> dict[int, pa.Table]:
+                      erosion_iterations: int = 0, erosion_kernel_px: int = 3) -> dict[int, pa.Table]:
     """MASK_SCHEMA tables of several keyframes of one log, keyed by keyframe index."""
     return {i: segment_frame_detections(log, i, t, segmenter, erosion_iterations=erosion_iterations,
                                         erosion_kernel_px=erosion_kernel_px)[0]
