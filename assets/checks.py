@@ -1,0 +1,150 @@
+"""Asset checks on every per-frame labeling asset, and a per-scene pseudo-label quality floor.
+
+Each check reads the run's partitions from the label store and applies the plain checks of
+cm3d_pipeline.labeling.checks (finite values, boxes within the sensor range and near the ground,
+sizes within a factor of the class priors, valid classes, 2D boxes and masks inside the image,
+NMS output a subset of its input). Box assets have two checks: `<asset>_valid` (corruption:
+non-finite values, non-positive sizes, unknown classes; blocking on the labels that feed
+training, ground truth and fused_pseudo_labels, so a failure stops what depends on them) and
+`<asset>_plausible` (range, ground, size priors; a warning: one odd pseudo-label should not stop
+a scene). A failing check's description names the frame and the box.
+"""
+
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+import dagster as dg
+import numpy as np
+
+from assets.partitions import FRAMES, SCENES
+from cm3d_pipeline.classes import CLASSES
+from cm3d_pipeline.labeling import checks
+from cm3d_pipeline.labeling.priors import load_shape_priors
+from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.scenes import frame_index
+from resources.label_store import split_partition_key
+from resources.sensor_logs import SensorLogStore
+from resources.training import LabelStoreRoot
+
+MAX_RANGE_M = 150.0  # every importer's LiDAR range is below this (nuScenes 70-100 m, AV2 ~200 m labelled to 150 m)
+MAX_GRADE = 0.05  # ground height may change by 5 % of the distance from the ego (hills; AV2's city frame)
+SIZE_FACTOR = 3.0
+MAP_FLOOR = float(os.environ.get("CM3D_SCENE_MAP_FLOOR", "0.05"))
+
+FrameCheck = Callable[[Any, dict[str, Any]], list[checks.Problem]]
+
+
+def _ego_xyz(sensor_logs: SensorLogStore, scene: str, index: int, cache: dict) -> np.ndarray:
+    """The ego position at a keyframe (from the log's keyframe metadata; the sweep pose when absent)."""
+    if (scene, index) not in cache:
+        with sensor_logs.open(scene) as log:
+            pose = log.info.keyframes[index].ego_pose
+            xyz = np.asarray(pose[:3]) if pose is not None else log.keyframe(index).sweep.T_global_from_ego[:3, 3]
+        cache[(scene, index)] = np.asarray(xyz, dtype=np.float64)
+    return cache[(scene, index)]
+
+
+def _frame_check(asset: str, rule: FrameCheck, *, blocking: bool, needs_ego: bool, description: str, name: str = "valid",
+                 severity: dg.AssetCheckSeverity = dg.AssetCheckSeverity.ERROR) -> dg.AssetChecksDefinition:
+    @dg.asset_check(asset=asset, name=f"{asset}_{name}", partitions_def=FRAMES, blocking=blocking, description=description)
+    def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot) -> dg.AssetCheckResult:
+        store: LabelStore = label_store.store
+        cache: dict = {}
+        failed, checked = [], 0
+        for key in context.partition_keys:
+            scene, frame = split_partition_key(key)
+            if store.find(asset, scene, frame) is None:
+                continue  # a frame the scene does not have (ranges skip those)
+            extra: dict[str, Any] = {"store": store, "scene": scene, "frame": frame}
+            if needs_ego:
+                extra["ego"] = _ego_xyz(sensor_logs, scene, frame_index(frame or ""), cache)
+            problems = rule(store.read(asset, scene, frame), extra)
+            checked += 1
+            if problems:
+                failed.append(checks.describe(problems, asset=asset, scene=scene, frame=frame_index(frame or "")))
+        return dg.AssetCheckResult(
+            passed=not failed, severity=severity,
+            description="; ".join(failed[:3]) + (f"; and {len(failed) - 3} more frames" if len(failed) > 3 else "")
+            if failed else f"{checked} frames valid",
+            metadata={"frames_checked": checked, "frames_failed": len(failed)})
+
+    return check
+
+
+def _corrupt_boxes(classes: tuple[str, ...] = CLASSES) -> FrameCheck:
+    """Non-finite values, non-positive sizes, unknown classes (range and ground unbounded)."""
+    def rule(value: Any, extra: dict[str, Any]) -> list[checks.Problem]:
+        return checks.check_boxes(value, ego_xyz=np.zeros(3), max_range_m=np.inf, ground_z=0.0, ground_tolerance_m=np.inf,
+                                  floating_tolerance_m=np.inf, priors=None, classes=classes)
+
+    return rule
+
+
+def _implausible_boxes(*, priors: bool, classes: tuple[str, ...] = CLASSES) -> FrameCheck:
+    """Boxes beyond the sensor range, under or far above the ground, or far from the class's size prior."""
+    table = load_shape_priors("llm") if priors else None
+    corrupt = _corrupt_boxes(classes)
+
+    def rule(value: Any, extra: dict[str, Any]) -> list[checks.Problem]:
+        ego = extra["ego"]
+        found = checks.check_boxes(value, ego_xyz=ego, max_range_m=MAX_RANGE_M, ground_z=float(ego[2]), max_grade=MAX_GRADE,
+                                   priors=table, size_factor=SIZE_FACTOR, classes=classes)
+        already = {(p.row, p.field) for p in corrupt(value, extra)}
+        return [p for p in found if (p.row, p.field) not in already]
+
+    return rule
+
+
+def _box_checks(asset: str, *, blocking: bool, priors: bool, classes: tuple[str, ...] = CLASSES, what: str) -> list:
+    return [
+        _frame_check(asset, _corrupt_boxes(classes), blocking=blocking, needs_ego=False,
+                     description=f"{what}: finite, positive sizes, valid classes" + (" (blocking: training reads it)" if blocking else "")),
+        _frame_check(asset, _implausible_boxes(priors=priors, classes=classes), blocking=False, needs_ego=True, name="plausible",
+                     severity=dg.AssetCheckSeverity.WARN,
+                     description=f"{what}: within {MAX_RANGE_M:g} m, near the ground" + (", sizes within 3x of the class priors" if priors else "")),
+    ]
+
+
+def _nms_subset(value: Any, extra: dict[str, Any]) -> list[checks.Problem]:
+    return checks.check_subset(value, extra["store"].read("frame_cuboids", extra["scene"], extra["frame"]))
+
+
+FRAME_CHECKS = [
+    *_box_checks("ground_truth_boxes", blocking=True, priors=False, what="ground-truth boxes"),
+    _frame_check("camera_detections", lambda v, e: checks.check_detections(v), blocking=False, needs_ego=False,
+                 description="finite 2D boxes inside their image, scores in [0, 1], valid classes"),
+    _frame_check("camera_masks", lambda v, e: checks.check_masks(v), blocking=False, needs_ego=False,
+                 description="masks at their image's size (run lengths, areas), boxes inside the image, valid classes"),
+    _frame_check("lidar_sweeps", lambda v, e: checks.check_points(v), blocking=False, needs_ego=False,
+                 description="(N, 5) finite points"),
+    *_box_checks("frame_cuboids", blocking=False, priors=True, what="lifted cuboids"),
+    _frame_check("nms_cuboids", _nms_subset, blocking=False, needs_ego=False,
+                 description="every NMS output box is one of its frame_cuboids"),
+    *_box_checks("bev_boxes", blocking=False, priors=False, classes=(*CLASSES, "object"), what="LiDAR-only boxes"),
+    *_box_checks("fused_pseudo_labels", blocking=True, priors=True, what="the pseudo-labels pre-training reads"),
+]
+
+
+@dg.asset_check(asset="pseudo_label_eval", partitions_def=SCENES, blocking=False,
+                description=f"pseudo-label mAP of the scene is at least {MAP_FLOOR} ($CM3D_SCENE_MAP_FLOOR) where it has ground truth")
+def pseudo_label_map_floor(context: dg.AssetCheckExecutionContext, label_store: LabelStoreRoot) -> dg.AssetCheckResult:
+    """Warn (non-blocking) when a scene's pseudo-labels score below the floor."""
+    store = label_store.store
+    low, scores = [], {}
+    for scene in context.partition_keys:
+        if store.find("pseudo_label_eval", scene) is None:
+            continue
+        result = store.read("pseudo_label_eval", scene)
+        if result.get("evaluated"):
+            scores[scene] = float(result["mAP"])
+            if scores[scene] < MAP_FLOOR:
+                low.append(f"{scene} mAP {scores[scene]:.3f}")
+    return dg.AssetCheckResult(
+        passed=not low, severity=dg.AssetCheckSeverity.WARN,
+        description=(f"below the floor {MAP_FLOOR}: " + ", ".join(low)) if low else f"{len(scores)} scenes at or above {MAP_FLOOR}",
+        metadata={"mAP": dg.MetadataValue.json(scores)})
+
+
+ASSET_CHECKS = [*FRAME_CHECKS, pseudo_label_map_floor]
