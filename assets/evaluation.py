@@ -9,12 +9,11 @@ import pyarrow as pa
 from assets._frames import scene_boxes
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
-from cm3d_pipeline.ablation import markdown_table, run_ablation
+from cm3d_pipeline.ablation import collect_table, markdown_table
+from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, pr_curve_png, samples_from_manifest
 from cm3d_pipeline.evaluation.runner import EvaluationReport
 from cm3d_pipeline.labeling.config import ablation_configs
-from resources.models import Detector2D, Segmenter
-from resources.sensor_logs import SensorLogStore
 
 PREDICTIONS = "fused_pseudo_labels"
 
@@ -89,26 +88,24 @@ def pseudo_label_eval_all(
 
 
 class AblationConfig(dg.Config):
-    """Where the ablation writes, and which scenes and rows it runs (empty: all)."""
+    """Where `cm3d ablation` wrote its rows, and which rows the table shows (empty: all)."""
 
     out_dir: str = ""  # "" = <data root>/ablation
-    scenes: list[str] = []
     rows: list[str] = []
 
 
-@dg.asset(code_version="1", group_name="evaluation")
-def ablation_table(
-    context: dg.AssetExecutionContext, config: AblationConfig, sensor_logs: SensorLogStore, detector: Detector2D, segmenter: Segmenter
-) -> list[dict]:
-    """The refinement ablation of METHOD.md: the labeling DAG once per configuration row, each row
-    in its own label store and Dagster instance under out_dir; mAP/NDS per row (scenes with GT)."""
-    rows = ablation_configs()
+@dg.asset(code_version="2", group_name="evaluation")
+def ablation_table(context: dg.AssetExecutionContext, config: AblationConfig) -> list[dict]:
+    """The refinement ablation of METHOD.md from the rows `cm3d ablation` ran (each row's runs are
+    ordinary Dagster runs into its own label store under out_dir): mAP/NDS per row."""
+    rows = list(ablation_configs())
     unknown = sorted(set(config.rows) - set(rows))
     if unknown:
-        raise dg.Failure(f"unknown ablation rows {unknown}; choose from {list(rows)}")
-    chosen = {name: rows[name] for name in config.rows} if config.rows else rows
+        raise dg.Failure(f"unknown ablation rows {unknown}; choose from {rows}")
     out = Path(config.out_dir) if config.out_dir else paths.data_root() / "ablation"
-    table = run_ablation(out, sensor_logs.directory, detector=detector, segmenter=segmenter,
-                         scenes=list(config.scenes) or None, rows=chosen)
+    try:
+        table = collect_table(out, list(config.rows) or rows)
+    except Cm3dError as exc:
+        raise dg.Failure(str(exc)) from exc
     context.add_output_metadata({"table": dg.MetadataValue.md(markdown_table(table)), "out_dir": dg.MetadataValue.path(str(out))})
     return table

@@ -8,17 +8,19 @@ Each subcommand lives beside the code it drives, in a module with `add_arguments
 from __future__ import annotations
 
 import argparse
+import os
 import logging
 import sys
 from typing import Any, Callable
 
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.quiet import quiet_dagster
 
 Command = tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Any], str]
 
 
 def _commands() -> dict[str, Command]:
-    from cm3d_pipeline import ablation, demo, register, study
+    from cm3d_pipeline import ablation, demo, label, materialize, register, study
     from cm3d_pipeline.evaluation import command as eval_command
     from cm3d_pipeline.exports import command as export_command
     from cm3d_pipeline.importers import command as import_command
@@ -32,6 +34,8 @@ def _commands() -> dict[str, Command]:
         "demo": module(demo, "generate synthetic scenes and run the labeling DAG through Dagster, offline"),
         "import": module(import_command, "convert a dataset (nuScenes, Argoverse 2, nuScenes sample) to cm3d MCAP logs"),
         "synth": module(synth_command, "generate seeded synthetic scenes as cm3d MCAP logs"),
+        "label": module(label, "label a folder of logs through Dagster ($DAGSTER_HOME): every per-frame stage, rollups, metrics"),
+        "materialize": module(materialize, "run a Dagster asset selection per scene: scene-level assets, then per-frame ones"),
         "register": module(register, "add the logs of a folder as scene/frame partitions of the Dagster instance ($DAGSTER_HOME)"),
         "eval": module(eval_command, "evaluate nuScenes-format predictions against ground truth"),
         "export": module(export_command, "write pseudo-labels as nuScenes results JSON or Foxglove-viewable MCAP"),
@@ -47,7 +51,8 @@ def _commands() -> dict[str, Command]:
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (exposed for docs and tests)."""
     parser = argparse.ArgumentParser(prog="cm3d", description="CM3D shelf-supervised 3D pseudo-labeling pipeline")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="debug logging, with Dagster's beta warnings and migration lines (hidden by default)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (add_arguments, run, help_text) in _commands().items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -60,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `cm3d` console script; returns the process exit code."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    if args.verbose:
+        os.environ["CM3D_VERBOSE"] = "1"
+    quiet_dagster()
     try:
         return int(args._run(args) or 0)
     except Cm3dError as exc:

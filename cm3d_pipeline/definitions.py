@@ -3,17 +3,29 @@
 `dagster dev -w workspace.yaml` loads `defs`. Paths come from the resources' fields, which
 default to $CM3D_HOME/logs and $CM3D_HOME/labels (CM3D_HOME defaults to ~/.cm3d), resolved
 when a run or tick uses them. Models default to the offline backends (coco-ssd, grabcut).
+Schedules: `relabel_schedule` (on; cron $CM3D_RELABEL_CRON, default nightly 02:00, at most
+$CM3D_RELABEL_MAX_SCENES scenes per tick, default 20) and `training_schedule` (off until turned
+on; cron $CM3D_TRAINING_CRON, default Sundays 04:00).
 """
 
 from __future__ import annotations
 
-import dagster as dg
+import os
 
-from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes
-from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor
-from assets.training import TrainingGraph, build_training_graph, training_chain_sensor
-from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore
-from resources.models import Detector2D, Segmenter
+from cm3d_pipeline.quiet import quiet_dagster
+
+quiet_dagster()  # before the asset modules import: their beta APIs warn at definition time
+
+import dagster as dg  # noqa: E402
+
+from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes  # noqa: E402
+from assets.checks import ASSET_CHECKS  # noqa: E402
+from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor  # noqa: E402
+from assets.schedules import build_relabel_schedule, build_training_schedule  # noqa: E402
+from assets.training import TrainingGraph, build_training_graph, training_chain_sensor  # noqa: E402
+from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore  # noqa: E402
+from resources.labeling import LabelingSettings  # noqa: E402
+from resources.models import Detector2D, Segmenter  # noqa: E402
 
 SCENE_ASSETS = [scenes.scene_manifest]
 FRAME_ASSETS = [ground_truth.ground_truth_boxes, detection.camera_detections, detection.camera_masks, *lifting.LIFTING_ASSETS]
@@ -34,14 +46,14 @@ frames_job = dg.define_asset_job("frames_job", selection=dg.AssetSelection.asset
 rollup_job = dg.define_asset_job("scene_rollup_job", selection=dg.AssetSelection.assets(*ROLLUP_ASSETS),
                                  description="Per scene: ground truth, pseudo-label metrics and exports gathered from its frames.")
 ablation_job = dg.define_asset_job("ablation_job", selection=dg.AssetSelection.assets(*ABLATION_ASSETS),
-                                   description="The refinement ablation table: the labeling DAG once per configuration row.")
+                                   description="The refinement ablation table, read from the rows `cm3d ablation` ran.")
 summary_job = dg.define_asset_job("summary_job", selection=dg.AssetSelection.assets(*SUMMARY_ASSETS),
                                   description="Pseudo-label metrics over every scene with ground truth.")
 
 
 def build_resources(
     log_dir: str = "", label_root: str = "", detector: Detector2D | None = None, segmenter: Segmenter | None = None,
-    training: DetectorTraining | None = None,
+    training: DetectorTraining | None = None, labeling: LabelingSettings | None = None,
 ) -> dict[str, object]:
     """The resource dict; empty paths mean the $CM3D_HOME defaults, None models the offline defaults.
 
@@ -54,21 +66,31 @@ def build_resources(
         "detector": detector or Detector2D(),
         "segmenter": segmenter or Segmenter(),
         "detector_training": training or DetectorTraining(),
+        "labeling": labeling or LabelingSettings(),
     }
 
 
 def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, object] | None = None) -> dg.Definitions:
-    """The code location: labeling and training assets, their jobs, sensors and resources."""
+    """The code location: labeling and training assets, their jobs, schedules, sensors and resources."""
+    resources = resources or build_resources()
+    schedules = [
+        build_relabel_schedule(frames_job, FRAME_ASSETS, resources, cron=os.environ.get("CM3D_RELABEL_CRON", "0 2 * * *"),
+                               max_scenes_per_tick=int(os.environ.get("CM3D_RELABEL_MAX_SCENES", "20")),
+                               default_status=dg.DefaultScheduleStatus.RUNNING),
+        build_training_schedule(training.jobs["training_job"], cron=os.environ.get("CM3D_TRAINING_CRON", "0 4 * * 0")),
+    ]
     return dg.Definitions(
         assets=LABELING_ASSETS + training.assets,
         jobs=[ingest_job, frames_job, rollup_job, summary_job, ablation_job, *training.jobs.values()],
+        asset_checks=ASSET_CHECKS,
+        schedules=schedules,
         sensors=[
             build_scene_log_sensor(ingest_job),
             build_scene_frames_sensor(frames_job),
             build_scene_rollup_sensor(frames_job, rollup_job),
             training_chain_sensor(training),
         ],
-        resources=resources or build_resources(),
+        resources=resources,
     )
 
 

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from cm3d_pipeline import paths
+from cm3d_pipeline.quiet import prepare_instance_home
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +53,7 @@ def run(args: argparse.Namespace) -> int:
     for folder in (log_dir, label_dir):  # the demo's own outputs; regenerated from the seed
         if folder.exists():
             shutil.rmtree(folder)
-    dagster_home.mkdir(parents=True, exist_ok=True)
-    (dagster_home / "dagster.yaml").touch()
+    prepare_instance_home(dagster_home)
 
     config = SynthConfig().with_overrides(num_keyframes=args.keyframes)
     start = time.perf_counter()

@@ -32,15 +32,9 @@ class SceneRunResult:
     seconds: float
 
 
-def labeling_run_config(overrides: dict[str, Any] | None, log_level: str) -> dict[str, Any]:
-    """Run config giving every 3D stage the same LabelingConfig overrides (dotted keys)."""
-    from assets.lifting import LIFTING_ASSETS
-
-    config: dict[str, Any] = {"loggers": {"console": {"config": {"log_level": log_level}}}}
-    if overrides:
-        text = json.dumps(overrides)
-        config["ops"] = {a.op.name: {"config": {"overrides_json": text}} for a in LIFTING_ASSETS}
-    return config
+def quiet_run_config(log_level: str) -> dict[str, Any]:
+    """Run config setting the level of Dagster's console logger."""
+    return {"loggers": {"console": {"config": {"log_level": log_level}}}}
 
 
 def run_scenes(
@@ -59,13 +53,15 @@ def run_scenes(
     Args:
         resources: resource overrides (e.g. {"detector": Detector2D(backend="oracle")}) on top of
             the code location's, whose paths are set to log_dir and label_root.
-        labeling_overrides: dotted LabelingConfig overrides for the 3D stages, e.g. {"nms.enabled": False}.
+        labeling_overrides: dotted LabelingConfig overrides for the 3D stages, e.g. {"nms.enabled": False}
+            (the `labeling` resource of these runs).
         export_dir: where scene_export writes (default: `exports` beside `label_root`).
         log_level: level of Dagster's console logger for these runs ("DEBUG" shows every event).
 
     Raises:
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
     """
+    from assets.checks import ASSET_CHECKS
     from assets.partitions import register_scene_partitions, scene_frame_range_tags
     from cm3d_pipeline import definitions as d
 
@@ -76,14 +72,17 @@ def run_scenes(
         with SceneLog(found[scene].path) as log:
             counts[scene] = log.num_keyframes
     register_scene_partitions(instance, counts)
+    from resources.labeling import LabelingSettings
+
     res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
-    quiet = labeling_run_config(None, log_level)
-    frames_config = labeling_run_config(labeling_overrides, log_level)
+    if labeling_overrides:
+        res["labeling"] = LabelingSettings.from_overrides(labeling_overrides)
+    quiet = quiet_run_config(log_level)
     exports = Path(export_dir) if export_dir is not None else Path(label_root).parent / "exports"
     rollup_config = {**quiet, "ops": {"scene_export": {"config": {"export_dir": str(exports)}}}}
 
     def materialize(selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:
-        return dg.materialize(d.ALL_ASSETS, selection=selection, instance=instance, resources=res, **kwargs)
+        return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=res, **kwargs)
 
     results = []
     for scene in chosen:
@@ -91,7 +90,7 @@ def run_scenes(
         logger.info("scene %s: %d keyframes", scene, counts[scene])
         runs = [
             materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet),
-            materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=frames_config),
+            materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet),
             materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config),
         ]
         results.append(SceneRunResult(scene, counts[scene], tuple(r.run_id for r in runs), time.perf_counter() - start))
@@ -144,7 +143,7 @@ def run_training_chain(
     results = []
     for stage in graph.stages:
         names = [a.key.path[-1] for a in stage.assets]
-        config: dict[str, Any] = {"loggers": {"console": {"config": {"log_level": log_level}}}}
+        config: dict[str, Any] = quiet_run_config(log_level)
         ops = {n: {"config": op_config[n]} for n in names if op_config and n in op_config}
         if ops:
             config["ops"] = ops
@@ -180,3 +179,10 @@ def _materialized(instance: dg.DagsterInstance, asset: dg.AssetsDefinition, part
     if partition is not None:
         return partition in done
     return set(asset.partitions_def.get_partition_keys(dynamic_partitions_store=instance)) <= done
+
+
+def ablation_instance(out_dir: str | Path) -> dg.DagsterInstance:
+    """The ablation rows' own Dagster instance, `<out>/dagster` (created when missing)."""
+    from cm3d_pipeline.quiet import prepare_instance_home
+
+    return dg.DagsterInstance.from_config(str(prepare_instance_home(Path(out_dir) / "dagster")))

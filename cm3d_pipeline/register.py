@@ -7,9 +7,11 @@ partitions by hand with `dagster asset materialize` when no daemon is running.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from cm3d_pipeline import paths
+from cm3d_pipeline.quiet import prepare_instance_home
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
     for scene, log_file in discover_logs(log_dir).items():
         with SceneLog(log_file.path) as log:
             counts[scene] = log.num_keyframes
+    if os.environ.get("DAGSTER_HOME"):
+        prepare_instance_home(os.environ["DAGSTER_HOME"])  # created when missing, telemetry off when new
     instance = dg.DagsterInstance.get()
     register_scene_partitions(instance, counts)
     for scene, n in counts.items():

@@ -23,6 +23,7 @@ from typing import Any
 
 from cm3d_pipeline.atomic import atomic_write, atomic_write_json, atomic_write_text
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.quiet import prepare_instance_home
 
 logger = logging.getLogger(__name__)
 
@@ -122,8 +123,7 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
         for folder in (log_dir, label_dir, home):
             if folder.exists():
                 shutil.rmtree(folder)
-        home.mkdir(parents=True)
-        (home / "dagster.yaml").touch()
+        prepare_instance_home(home)
         atomic_write_json(out / STATE_NAME, state)
     else:
         logger.info("resuming the study in %s: done %s", out, ", ".join(state["completed"]) or "nothing")

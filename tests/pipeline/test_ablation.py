@@ -38,7 +38,7 @@ def test_ablation_writes_a_table_with_one_row_per_configuration(tmp_path: Path) 
     assert LabelStore(tmp_path / "ablation" / "labels" / "erosion").frames("fused_pseudo_labels", "synth-0000") == ["000", "001"]
 
 
-def test_ablation_asset_materializes_the_table(tmp_path: Path) -> None:
+def test_ablation_asset_reads_the_rows_cm3d_ablation_ran(tmp_path: Path) -> None:
     import dagster as dg
 
     from assets.evaluation import ablation_table
@@ -46,10 +46,16 @@ def test_ablation_asset_materializes_the_table(tmp_path: Path) -> None:
 
     logs = tmp_path / "logs"
     generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=1, name="synth-0000")
-    resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"),
-                                  detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"))
+    resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))
     config = {"ops": {"ablation_table": {"config": {"out_dir": str(tmp_path / "ablation"), "rows": ["+nms"]}}}}
     with dg.instance_for_test() as instance:
+        # before the rows ran: one clear error naming the row and the command
+        failed = dg.materialize([ablation_table], resources=resources, run_config=config, instance=instance, raise_on_error=False)
+        assert not failed.success
+        error = failed.get_step_failure_events()[0].step_failure_data.error
+        assert "'+nms' has no results" in error.message and "cm3d ablation" in error.message
+        run_ablation(tmp_path / "ablation", logs, detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"),
+                     rows={"+nms": ablation_configs()["+nms"]})
         result = dg.materialize([ablation_table], resources=resources, run_config=config, instance=instance)
     assert result.success
     (row,) = LabelStore(tmp_path / "labels").read("ablation_table")

@@ -138,3 +138,26 @@ def test_rollup_sensor_requests_the_scene_of_a_finished_frames_run(logs: Path, t
                                              dagster_run=instance.get_run_by_id(frames.run_id))
     request = d.defs.get_sensor_def("scene_rollup_sensor")(ctx)
     assert request.partition_key == "tiny-a" and frames.run_id in request.run_key
+
+
+def test_asset_modules_import_without_the_code_location() -> None:
+    """No import cycle: assets.evaluation (and the ablation it reads) load without cm3d_pipeline.definitions."""
+    import subprocess
+    import sys
+
+    code = ("import sys, assets.evaluation, cm3d_pipeline.ablation; "
+            "sys.exit(1 if 'cm3d_pipeline.definitions' in sys.modules or 'cm3d_pipeline.local_runs' in sys.modules else 0)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_the_code_location_has_its_schedules_and_checks() -> None:
+    from cm3d_pipeline import definitions as d
+
+    schedules = {s.name: s for s in d.defs.schedules}
+    assert set(schedules) == {"relabel_schedule", "training_schedule"}
+    assert schedules["relabel_schedule"].cron_schedule == "0 2 * * *"
+    assert schedules["relabel_schedule"].default_status == dg.DefaultScheduleStatus.RUNNING
+    assert schedules["training_schedule"].job_name == "training_job"
+    checked = {k.asset_key.path[-1] for k in d.defs.resolve_asset_graph().asset_check_keys}
+    assert {a.key.path[-1] for a in d.FRAME_ASSETS} <= checked

@@ -1,0 +1,84 @@
+"""`cm3d label`: label a folder of logs through Dagster on the instance at $DAGSTER_HOME.
+
+Registers the logs as scene/frame partitions, materializes every per-frame stage and the scene
+rollups (one frames run per scene, as the sensors would launch them), then prints per scene
+the label counts and, where the log has ground truth, the pseudo-labels' mAP/NDS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections import Counter
+from pathlib import Path
+
+from cm3d_pipeline import paths
+from cm3d_pipeline.errors import Cm3dError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--logs", type=Path, required=True, help="folder of <scene>.mcap logs")
+    parser.add_argument("--labels", type=Path, default=None, help="label store (default: $CM3D_HOME/labels)")
+    parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log in --logs)")
+    parser.add_argument("--detector", choices=("coco-ssd", "grounding-dino", "owlv2", "oracle"), default="coco-ssd",
+                        help="2D detector (default coco-ssd, offline; oracle = projected ground truth, synthetic data only)")
+    parser.add_argument("--detector-weights", default="", help="model directory of grounding-dino / owlv2")
+    parser.add_argument("--segmenter", choices=("grabcut", "sam", "box"), default="grabcut", help="segmenter (default grabcut)")
+    parser.add_argument("--segmenter-weights", default="", help="model directory of sam")
+    parser.add_argument("--device", default="auto", help="device of the 2D models (auto, cpu, cuda)")
+    parser.add_argument("--set", dest="overrides", default="{}",
+                        help='labeling settings as a JSON object of dotted overrides, e.g. \'{"nms.enabled": false}\'')
+
+
+def run(args: argparse.Namespace) -> int:
+    import dagster as dg
+
+    from cm3d_pipeline.labelstore import LabelStore
+    from cm3d_pipeline.local_runs import run_scenes
+    from cm3d_pipeline.quiet import prepare_instance_home
+    from cm3d_pipeline.scenes import discover_logs
+    from resources.models import Detector2D, Segmenter
+
+    log_dir = args.logs.expanduser().resolve()
+    if not log_dir.is_dir():
+        raise Cm3dError(f"--logs {log_dir} is not a folder")
+    found = discover_logs(log_dir)
+    if not found:
+        raise Cm3dError(f"--logs {log_dir} holds no <scene>.mcap logs")
+    scenes = [s for s in args.scenes.split(",") if s] if args.scenes else sorted(found)
+    unknown = [s for s in scenes if s not in found]
+    if unknown:
+        raise Cm3dError(f"scenes {unknown} have no log in {log_dir}; it has {sorted(found)}")
+    try:
+        overrides = json.loads(args.overrides)
+    except ValueError as exc:
+        raise Cm3dError(f"--set is not a JSON object: {exc}") from exc
+    from resources.labeling import LabelingSettings
+
+    labeling = LabelingSettings.from_overrides(overrides)
+    labeling.build()  # a bad field fails here, naming it, before any run
+    label_dir = paths.label_dir(args.labels)
+    if not os.environ.get("DAGSTER_HOME"):
+        os.environ["DAGSTER_HOME"] = str(paths.data_root() / "dagster")
+        print(f"DAGSTER_HOME is not set: using {os.environ['DAGSTER_HOME']}")
+    prepare_instance_home(os.environ["DAGSTER_HOME"])  # created when missing, telemetry off when new
+    instance = dg.DagsterInstance.get()
+    models = {"detector": Detector2D(backend=args.detector, weights=args.detector_weights, device=args.device),
+              "segmenter": Segmenter(backend=args.segmenter, weights=args.segmenter_weights, device=args.device),
+              "labeling": labeling}
+    start = time.perf_counter()
+    results = run_scenes(instance, log_dir, label_dir, scenes, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
+    store = LabelStore(label_dir)
+    print(f"labeled {sum(r.num_frames for r in results)} keyframes of {len(results)} scenes in "
+          f"{time.perf_counter() - start:.1f} s (detector {args.detector}, segmenter {args.segmenter}) -> {label_dir}")
+    for result in results:
+        counts = Counter(c for _, t in store.iter_frames("fused_pseudo_labels", result.scene) for c in t.column("class").to_pylist())
+        line = (f"scene {result.scene}: {result.num_frames} keyframes, {sum(counts.values())} pseudo-labels "
+                f"({', '.join(f'{c} {n}' for c, n in counts.most_common())})")
+        metrics = store.read("pseudo_label_eval", result.scene)
+        line += f"; mAP {metrics['mAP']:.3f} NDS {metrics['NDS']:.3f}" if metrics.get("evaluated") else "; no ground truth"
+        print(line + f"; {result.seconds:.1f} s")
+    print(f"runs in the Dagster instance at {instance.root_directory}; browse: dagster dev -w workspace.yaml")
+    return 0
