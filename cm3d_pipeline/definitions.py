@@ -3,6 +3,8 @@
 `dagster dev -w workspace.yaml` loads `defs`. Paths come from the resources' fields, which
 default to $CM3D_HOME/logs and $CM3D_HOME/labels (CM3D_HOME defaults to ~/.cm3d), resolved
 when a run or tick uses them. Models default to the offline backends (coco-ssd, grabcut).
+A data root may hold `resources.json` (resources/settings_file.py: detector, segmenter, labeling
+settings); `cm3d demo` writes one so the code location over a demo uses the demo's models.
 Schedules: `relabel_schedule` (on; cron $CM3D_RELABEL_CRON, default nightly 02:00, at most
 $CM3D_RELABEL_MAX_SCENES scenes per tick, default 20) and `training_schedule` (off until turned
 on; cron $CM3D_TRAINING_CRON, default Sundays 04:00).
@@ -26,6 +28,7 @@ from assets.training import TrainingGraph, build_training_graph, training_chain_
 from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore  # noqa: E402
 from resources.labeling import LabelingSettings  # noqa: E402
 from resources.models import Detector2D, Segmenter  # noqa: E402
+from resources.settings_file import load_resource_settings  # noqa: E402
 
 SCENE_ASSETS = [scenes.scene_manifest]
 FRAME_ASSETS = [ground_truth.ground_truth_boxes, detection.camera_detections, detection.camera_masks, *lifting.LIFTING_ASSETS]
@@ -94,4 +97,5 @@ def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, o
     )
 
 
-defs = build_definitions()
+# The models and labeling settings of $CM3D_HOME/resources.json when it exists (cm3d demo writes one).
+defs = build_definitions(resources=build_resources(**load_resource_settings()))

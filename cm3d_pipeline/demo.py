@@ -45,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from cm3d_pipeline.local_runs import run_scenes
     from cm3d_pipeline.synth import SynthConfig, generate_scenes
     from resources.models import Detector2D, Segmenter
+    from resources.settings_file import save_resource_settings
 
     if args.scenes < 1:
         raise SystemExit("cm3d demo: --scenes must be at least 1")
@@ -65,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     models = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
                                      oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
               "segmenter": Segmenter(backend=args.segmenter, grabcut_crop_px=128)}
+    save_resource_settings(out, detector=models["detector"], segmenter=models["segmenter"])  # for `CM3D_HOME=out dagster dev`
     start = time.perf_counter()
     results = run_scenes(instance, log_dir, label_dir, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
     print(f"labeled {sum(r.num_frames for r in results)} keyframes through Dagster in {time.perf_counter() - start:.1f} s "

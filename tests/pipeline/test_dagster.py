@@ -161,3 +161,22 @@ def test_the_code_location_has_its_schedules_and_checks() -> None:
     assert schedules["training_schedule"].job_name == "training_job"
     checked = {k.asset_key.path[-1] for k in d.defs.resolve_asset_graph().asset_check_keys}
     assert {a.key.path[-1] for a in d.FRAME_ASSETS} <= checked
+
+
+def test_resource_settings_file_round_trips_and_names_bad_fields(tmp_path: Path) -> None:
+    from cm3d_pipeline.errors import Cm3dError
+    from resources.models import Detector2D, Segmenter
+    from resources.settings_file import load_resource_settings, save_resource_settings, settings_path
+
+    save_resource_settings(tmp_path, detector=Detector2D(backend="oracle", oracle_noise=0.05), segmenter=Segmenter(backend="box"),
+                           labeling={"nms.enabled": False})
+    loaded = load_resource_settings(tmp_path)
+    assert loaded["detector"].oracle_noise == 0.05 and loaded["segmenter"].backend == "box"
+    assert loaded["labeling"].build().nms.enabled is False
+    settings_path(tmp_path).write_text(json.dumps({"detector": {"backend": "oracle", "thresh": 1}}))
+    with pytest.raises(Cm3dError, match=r"resources.json: detector.thresh is not a Detector2D field"):
+        load_resource_settings(tmp_path)
+    settings_path(tmp_path).write_text(json.dumps({"labeling": {"nms.bogus": 1}}))
+    with pytest.raises(Cm3dError, match="nms.bogus"):
+        load_resource_settings(tmp_path)
+    assert load_resource_settings(tmp_path / "none") == {}
