@@ -76,9 +76,13 @@ def stage_provenance(asset: str, resources: dict[str, Any]) -> str:
     return json_digest(stage_settings(asset, resources))
 
 
-def versioned_output(context: dg.AssetExecutionContext, value: dict[str, Any], settings: dict[str, Any]) -> dg.Output:
-    """The stage's output with its provenance tag and a data version of (code version, settings, content)."""
+def versioned_output(context: dg.AssetExecutionContext, value: dict[str, Any], settings: dict[str, Any],
+                     content: dict[str, Any] | None = None) -> dg.Output:
+    """The stage's output with its provenance tag and a data version of (code version, settings, content).
+
+    `content` is what the version digests when not the whole value (e.g. without local paths).
+    """
     code = context.assets_def.code_versions_by_key.get(context.asset_key) or ""
     provenance = json_digest(settings)
-    version = json_digest([code, provenance, content_digest(value)])
+    version = json_digest([code, provenance, content_digest(value if content is None else content)])
     return dg.Output(value, data_version=dg.DataVersion(version), tags={PROVENANCE_TAG: provenance})

@@ -3,6 +3,7 @@
 import dagster as dg
 
 from assets.partitions import SCENES
+from assets.provenance import versioned_output
 from cm3d_pipeline.scenes import build_manifest
 from resources.sensor_logs import SensorLogStore
 
@@ -13,8 +14,12 @@ from resources.sensor_logs import SensorLogStore
     backfill_policy=dg.BackfillPolicy.single_run(),
     kinds={"mcap"},
 )
-def scene_manifest(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore) -> dict[str, dict]:
-    """What each scene's log holds: keyframes, cameras, time span, map, ground truth."""
+def scene_manifest(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore) -> dg.Output:
+    """What each scene's log holds: keyframes, cameras, time span, map, ground truth.
+
+    Its data version is its content's digest (without the log's path), so a changed log marks the
+    scene's frames stale.
+    """
     out = {}
     for scene in context.partition_keys:
         with sensor_logs.open(scene) as log:
@@ -32,4 +37,5 @@ def scene_manifest(context: dg.AssetExecutionContext, sensor_logs: SensorLogStor
             "has_annotations": m["has_annotations"], "lanes": m["num_lanes"],
         })
     context.add_output_metadata(metadata)
-    return out
+    # the version ignores where the log lies: moving the data root re-labels nothing
+    return versioned_output(context, out, {}, content={k: {f: v for f, v in m.items() if f != "path"} for k, m in out.items()})

@@ -59,7 +59,7 @@ def _latest_tags(instance: dg.DagsterInstance, key: dg.AssetKey, tag_keys: list[
         part = ids[start:start + chunk]
         records = instance.fetch_materializations(dg.AssetRecordsFilter(asset_key=key, storage_ids=part), limit=len(part)).records
         for record in records:
-            tags = record.asset_materialization.tags or {} if record.asset_materialization else {}
+            tags = (record.asset_materialization.tags or {}) if record.asset_materialization else {}
             out[by_id[record.storage_id]] = {k: tags[k] for k in tag_keys if k in tags}
     return out
 

@@ -115,6 +115,19 @@ def test_a_refit_calibration_makes_every_scene_s_fusion_stale(labelled: dict) ->
                               tags=request.tags).success
     assert _tick(labelled, d.FRAME_ASSETS, resources) == []
 
+
+def test_a_changed_log_makes_its_scene_stale_once_re_ingested(labelled: dict) -> None:
+    instance, resources = labelled["instance"], _resources(labelled)
+    config = SynthConfig().with_overrides(num_keyframes=2, image_width=320, image_height=180)
+    generate_scene(labelled["logs"] / "synth-0001.mcap", config, seed=5, name="synth-0001", overwrite=True)
+    assert dg.materialize(d.LABELING_ASSETS, selection=d.SCENE_ASSETS, instance=instance, resources=resources,
+                          partition_key="synth-0001").success
+    requests = _tick(labelled, d.FRAME_ASSETS, resources)
+    assert set(_scenes(requests)) == {"synth-0001"} and len(_scenes(requests)["synth-0001"]) == len(d.FRAME_ASSETS)
+    assert dg.materialize(d.LABELING_ASSETS, selection=requests[0].asset_selection, instance=instance, resources=resources,
+                          tags=requests[0].tags).success
+    assert _tick(labelled, d.FRAME_ASSETS, resources) == []
+
 TICK = """
 import json, sys
 import dagster as dg
