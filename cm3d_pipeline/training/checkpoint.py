@@ -1,9 +1,9 @@
 """Checkpoints: atomic writes, `weights_only` reads, and initialisation from another checkpoint.
 
-A checkpoint is a dict of tensors and plain values (readable with `torch.load(...,
-weights_only=True)`): format tag, the TrainingConfig as a dict, completed epochs, model,
-optimiser, schedule and gradient-scaler states, the per-epoch history and what the run was
-initialised from. Initialising from a checkpoint with another class set loads every layer
+A checkpoint is a dict of tensors and plain values, so `read_checkpoint` loads it with
+weights_only=True (checkpoints are untrusted files). It holds a format tag, the TrainingConfig as
+a dict, completed epochs, model, optimiser, schedule and gradient-scaler states, the per-epoch
+history and what the run was initialised from. Initialising from a checkpoint with another class set loads every layer
 whose name and shape match; a head task is taken from the checkpoint's task with the same
 classes, and tasks without one are re-initialised and reported by layer name.
 """

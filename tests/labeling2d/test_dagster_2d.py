@@ -31,7 +31,8 @@ def _materialize(logs: Path, labels: Path, detector: Detector2D, segmenter: Segm
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key=SCENE)
         result = dg.materialize([scene_manifest, camera_detections, camera_masks], selection=[camera_detections, camera_masks],
                                 instance=instance, resources=resources, tags=scene_frame_range_tags(SCENE, 1))
-        assert result.success
+        stored = {(e.asset_key.path[-1], e.partition) for e in result.get_asset_materialization_events()}
+        assert stored == {("camera_detections", f"000|{SCENE}"), ("camera_masks", f"000|{SCENE}")}
         return result
 
 
@@ -83,7 +84,6 @@ def test_oracle_on_a_synthetic_scene_covers_every_frame_and_camera(tmp_path: Pat
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-0001")
         result = dg.materialize([scene_manifest, camera_detections, camera_masks], selection=[camera_detections, camera_masks],
                                 instance=instance, resources=resources, tags=scene_frame_range_tags("synth-0001", 2))
-        assert result.success
         per_partition = {(e.asset_key.to_user_string(), e.partition): e.event_specific_data.materialization.metadata
                          for e in result.get_asset_materialization_events()}
     assert set(per_partition) == {(a, f"{f}|synth-0001") for a in ("camera_detections", "camera_masks") for f in ("000", "001")}

@@ -35,8 +35,11 @@ def _run(logs: Path, labels: Path, instance: dg.DagsterInstance, overrides: dict
                  "label_store": LabelStoreRoot(root=str(labels)), "labeling": LabelingSettings.from_overrides(overrides)}
     register_scene_partitions(instance, {"synth-3d": 2})
     dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-3d")
-    return dg.materialize([scene_manifest, camera_masks, *LIFTING_ASSETS], selection=[camera_masks, *LIFTING_ASSETS],
-                          instance=instance, resources=resources, tags=scene_frame_range_tags("synth-3d", 2))
+    result = dg.materialize([scene_manifest, camera_masks, *LIFTING_ASSETS], selection=[camera_masks, *LIFTING_ASSETS],
+                            instance=instance, resources=resources, tags=scene_frame_range_tags("synth-3d", 2))
+    stored = {(e.asset_key.path[-1], e.partition) for e in result.get_asset_materialization_events()}
+    assert stored == {(a.key.path[-1], f"{f}|synth-3d") for a in [camera_masks, *LIFTING_ASSETS] for f in ("000", "001")}
+    return result
 
 
 def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Path) -> None:
@@ -45,7 +48,6 @@ def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Pat
     shutil.copy(synth_log, logs / "synth-3d.mcap")
     with dg.instance_for_test() as instance:
         result = _run(logs, tmp_path / "labels", instance, {})
-        assert result.success
         meta = {m.asset_key.to_user_string(): m.metadata for m in result.asset_materializations_for_node("frame_cuboids")}
         cub = meta["frame_cuboids"]
         assert cub["boxes"].value > 10 and "lane" in cub["heading_sources"].data
@@ -59,8 +61,7 @@ def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Pat
         bev_meta = result.asset_materializations_for_node("bev_boxes")[0].metadata
         assert bev_meta["backend"].value == "bev_components"
         # Ablation by configuration alone: NMS off passes every frame cuboid through.
-        off = _run(logs, tmp_path / "labels_off", instance, {"nms.enabled": False, "fusion.enabled": False})
-        assert off.success
+        _run(logs, tmp_path / "labels_off", instance, {"nms.enabled": False, "fusion.enabled": False})
         store_off = LabelStore(tmp_path / "labels_off")
         assert store_off.read("nms_cuboids", "synth-3d", "000").num_rows == store_off.read("frame_cuboids", "synth-3d", "000").num_rows
 
@@ -81,7 +82,7 @@ def test_fusion_calibration_is_fitted_on_held_out_scenes_and_used_by_fusion(tmp_
         config = {"ops": {"fusion_calibration": {"config": {"held_out_scenes": ["synth-0000"]}}}}
         result = dg.materialize(d.ALL_ASSETS, selection=d.CALIBRATION_ASSETS, instance=instance, run_config=config,
                                 resources=d.build_resources(log_dir=str(logs), label_root=str(labels), **models))
-        assert result.success
+        assert [e.asset_key.path[-1] for e in result.get_asset_materialization_events()] == ["fusion_calibration"]
         artifact = labels / "fusion_calibration" / "all.json"
         calibration = load_calibration(artifact)
         assert calibration.fitted_on == ("synth-0000",) and calibration.num_samples > 0 and calibration.parameter != 1.0

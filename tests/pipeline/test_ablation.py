@@ -57,7 +57,7 @@ def test_ablation_asset_reads_the_rows_cm3d_ablation_ran(tmp_path: Path) -> None
         run_ablation(tmp_path / "ablation", logs, detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"),
                      rows={"+nms": ablation_configs()["+nms"]})
         result = dg.materialize([ablation_table], resources=resources, run_config=config, instance=instance)
-    assert result.success
     (row,) = LabelStore(tmp_path / "labels").read("ablation_table")
+    assert result.output_for_node("ablation_table") == [row]
     assert row["row"] == "+nms" and 0.0 < row["mAP"] <= 1.0
     assert "| +nms |" in (tmp_path / "ablation" / "ablation.md").read_text()

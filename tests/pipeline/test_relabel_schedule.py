@@ -45,6 +45,15 @@ def _tick(world: dict, frame_assets: list, resources: dict) -> list[dg.RunReques
     return list(result.run_requests or [])
 
 
+def _run(world: dict, assets: list, resources: dict, request: dg.RunRequest) -> None:
+    """Run what a tick requested, as the daemon would; it must store exactly the selection over the scene's frames."""
+    result = dg.materialize(assets, selection=request.asset_selection, instance=world["instance"], resources=resources,
+                            tags=request.tags)
+    scene = request.tags["cm3d/relabel"]
+    stored = {(e.asset_key.path[-1], e.partition) for e in result.get_asset_materialization_events()}
+    assert stored == {(k.path[-1], str(frame_partition_key(scene, i))) for k in request.asset_selection for i in range(2)}
+
+
 def _scenes(requests: list[dg.RunRequest]) -> dict[str, list[str]]:
     return {r.tags["cm3d/relabel"]: sorted(k.path[-1] for k in r.asset_selection) for r in requests}
 
@@ -63,15 +72,12 @@ def test_a_code_version_bump_requests_exactly_the_scenes_still_labelled_with_the
     assert _scenes(requests) == {s: ["fused_pseudo_labels", "nms_cuboids"] for s in SCENES}
     # run what the tick asked for scene 1, as the daemon would; then only scene 0 remains
     request = next(r for r in requests if r.tags["cm3d/relabel"] == "synth-0001")
-    result = dg.materialize(everything, selection=request.asset_selection, instance=labelled["instance"],
-                            resources=resources, tags=request.tags)
-    assert result.success
+    _run(labelled, everything, resources, request)
     requests = _tick(labelled, assets, resources)
     assert _scenes(requests) == {"synth-0000": ["fused_pseudo_labels", "nms_cuboids"]}
     assert requests[0].tags["dagster/asset_partition_range_end"] == str(frame_partition_key("synth-0000", 1))
-    result = dg.materialize(everything, selection=requests[0].asset_selection, instance=labelled["instance"],
-                            resources=resources, tags=requests[0].tags)
-    assert result.success and _tick(labelled, assets, resources) == []
+    _run(labelled, everything, resources, requests[0])
+    assert _tick(labelled, assets, resources) == []
     # back on the code location's code version: both scenes are stale again (their nms is "2-test")
     assert set(_scenes(_tick(labelled, d.FRAME_ASSETS, resources))) == set(SCENES)
     for scene in SCENES:  # restore for the other tests
@@ -98,10 +104,8 @@ def test_a_changed_input_of_one_frame_makes_its_scene_stale(labelled: dict) -> N
                                                                                    "dagster/code_version": "2"}))
     requests = _tick(labelled, d.FRAME_ASSETS, resources)
     assert _scenes(requests) == {"synth-0000": ["frame_cuboids", "fused_pseudo_labels", "nms_cuboids"]}
-    result = dg.materialize(d.LABELING_ASSETS, selection=requests[0].asset_selection, instance=instance, resources=resources,
-                            tags=requests[0].tags)
-    assert result.success and _tick(labelled, d.FRAME_ASSETS, resources) == []
-
+    _run(labelled, d.LABELING_ASSETS, resources, requests[0])
+    assert _tick(labelled, d.FRAME_ASSETS, resources) == []
 
 
 def test_a_refit_calibration_makes_every_scene_s_fusion_stale(labelled: dict) -> None:
@@ -111,8 +115,7 @@ def test_a_refit_calibration_makes_every_scene_s_fusion_stale(labelled: dict) ->
     requests = _tick(labelled, d.FRAME_ASSETS, resources)
     assert _scenes(requests) == {s: ["fused_pseudo_labels"] for s in SCENES}
     for request in requests:
-        assert dg.materialize(d.LABELING_ASSETS, selection=request.asset_selection, instance=instance, resources=resources,
-                              tags=request.tags).success
+        _run(labelled, d.LABELING_ASSETS, resources, request)
     assert _tick(labelled, d.FRAME_ASSETS, resources) == []
 
 
@@ -120,12 +123,12 @@ def test_a_changed_log_makes_its_scene_stale_once_re_ingested(labelled: dict) ->
     instance, resources = labelled["instance"], _resources(labelled)
     config = SynthConfig().with_overrides(num_keyframes=2, image_width=320, image_height=180)
     generate_scene(labelled["logs"] / "synth-0001.mcap", config, seed=5, name="synth-0001", overwrite=True)
-    assert dg.materialize(d.LABELING_ASSETS, selection=d.SCENE_ASSETS, instance=instance, resources=resources,
-                          partition_key="synth-0001").success
+    manifest = dg.materialize(d.LABELING_ASSETS, selection=d.SCENE_ASSETS, instance=instance, resources=resources,
+                              partition_key="synth-0001")
+    assert [e.partition for e in manifest.get_asset_materialization_events()] == ["synth-0001"]
     requests = _tick(labelled, d.FRAME_ASSETS, resources)
     assert set(_scenes(requests)) == {"synth-0001"} and len(_scenes(requests)["synth-0001"]) == len(d.FRAME_ASSETS)
-    assert dg.materialize(d.LABELING_ASSETS, selection=requests[0].asset_selection, instance=instance, resources=resources,
-                          tags=requests[0].tags).success
+    _run(labelled, d.LABELING_ASSETS, resources, requests[0])
     assert _tick(labelled, d.FRAME_ASSETS, resources) == []
 
 TICK = """
