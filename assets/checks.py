@@ -36,14 +36,16 @@ MAP_FLOOR = float(os.environ.get("CM3D_SCENE_MAP_FLOOR", "0.05"))
 FrameCheck = Callable[[Any, dict[str, Any]], list[checks.Problem]]
 
 
-def _ego_xyz(sensor_logs: SensorLogStore, scene: str, index: int, cache: dict) -> np.ndarray:
-    """The ego position at a keyframe (from the log's keyframe metadata; the sweep pose when absent)."""
-    if (scene, index) not in cache:
+def _ego_xyz(store: LabelStore, sensor_logs: SensorLogStore, scene: str, index: int, cache: dict) -> np.ndarray:
+    """The ego position at a keyframe: the scene_manifest's keyframe ego translations (read once per
+    scene), or the sweep pose from the log when the log recorded none."""
+    if scene not in cache:
+        cache[scene] = store.read("scene_manifest", scene)["keyframe_ego_translation"]
+    xyz = cache[scene][index]
+    if xyz is None:
         with sensor_logs.open(scene) as log:
-            pose = log.info.keyframes[index].ego_pose
-            xyz = np.asarray(pose[:3]) if pose is not None else log.keyframe(index).sweep.T_global_from_ego[:3, 3]
-        cache[(scene, index)] = np.asarray(xyz, dtype=np.float64)
-    return cache[(scene, index)]
+            xyz = log.keyframe(index).sweep.T_global_from_ego[:3, 3]
+    return np.asarray(xyz, dtype=np.float64)
 
 
 def _frame_check(asset: str, rule: FrameCheck, *, blocking: bool, needs_ego: bool, description: str, name: str = "valid",
@@ -59,7 +61,7 @@ def _frame_check(asset: str, rule: FrameCheck, *, blocking: bool, needs_ego: boo
                 continue  # a frame the scene does not have (ranges skip those)
             extra: dict[str, Any] = {"store": store, "scene": scene, "frame": frame}
             if needs_ego:
-                extra["ego"] = _ego_xyz(sensor_logs, scene, frame_index(frame or ""), cache)
+                extra["ego"] = _ego_xyz(store, sensor_logs, scene, frame_index(frame or ""), cache)
             problems = rule(store.read(asset, scene, frame), extra)
             checked += 1
             if problems:

@@ -92,15 +92,19 @@ def stale_scenes(instance: dg.DagsterInstance, frame_assets: list[dg.AssetsDefin
     def combined(versions: list[str]) -> str:  # how Dagster records the version of a partitioned input
         return hashlib.sha256("".join(versions).encode()).hexdigest()
 
+    whole_scene: dict[tuple[dg.AssetKey, str], str] = {}  # (parent, scene) -> combined version of its frames
+
     def current_versions(parent: dg.AssetKey, partition: str, scene: str, num_frames: int) -> set[str]:
         """The recorded input versions that mean "unchanged": for a run over the scene's frames,
         over this one frame, or (unpartitioned, or past Dagster's partition threshold) the plain one."""
         if parent in keyed:
             versions = tags[parent]
             own = versions.get(partition, {}).get(DATA_VERSION_TAG, INITIAL)
-            scene_keys = sorted(str(frame_partition_key(scene, i)) for i in range(num_frames))
-            whole = [versions[k][DATA_VERSION_TAG] for k in scene_keys if DATA_VERSION_TAG in versions.get(k, {})]
-            return {own, combined([own]), combined(whole)}
+            if (parent, scene) not in whole_scene:
+                scene_keys = sorted(str(frame_partition_key(scene, i)) for i in range(num_frames))
+                whole_scene[(parent, scene)] = combined(
+                    [versions[k][DATA_VERSION_TAG] for k in scene_keys if DATA_VERSION_TAG in versions.get(k, {})])
+            return {own, combined([own]), whole_scene[(parent, scene)]}
         value = other_versions[parent]
         if isinstance(value, dict):
             own = value.get(scene, {}).get(DATA_VERSION_TAG, INITIAL)
