@@ -7,7 +7,6 @@ finally one summary run over all scenes.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -133,7 +132,7 @@ def run_training_chain(
     Raises:
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
     """
-    from assets.training import CHAIN_TAG, all_frames_range_tags
+    from assets.training import stage_run_requests
     from cm3d_pipeline import definitions as d
 
     graph = graph or d.TRAINING
@@ -147,23 +146,15 @@ def run_training_chain(
         ops = {n: {"config": op_config[n]} for n in names if op_config and n in op_config}
         if ops:
             config["ops"] = ops
-        tags = {CHAIN_TAG: chain, "cm3d/stage": stage.job_name}
-        runs: list[tuple[str | None, dict[str, Any]]]
-        if stage.partitions == "budgets":
-            runs = [(b, {"partition_key": b}) for b in graph.budgets]
-        elif stage.partitions == "frames":
-            runs = [(None, {"tags": {**tags, **all_frames_range_tags(instance)}})]
-        else:
-            runs = [(None, {})]
-        for partition, kwargs in runs:
+        for request in stage_run_requests(stage, graph, instance, chain):  # the runs the chain sensor would request
+            partition = request.partition_key
             if skip_materialized and all(_materialized(instance, a, partition) for a in stage.assets):
                 logger.info("training chain: %s%s is materialized, skipped", stage.job_name, f" [{partition}]" if partition else "")
                 continue
             start = time.perf_counter()
             logger.info("training chain: %s%s", stage.job_name, f" [{partition}]" if partition else "")
-            kwargs.setdefault("tags", tags)
-            result = dg.materialize(everything, selection=list(stage.assets), instance=instance, resources=res,
-                                    run_config=config, **kwargs)
+            result = dg.materialize(everything, selection=list(stage.assets), instance=instance, resources=res, run_config=config,
+                                    partition_key=partition, tags={**request.tags, "cm3d/stage": stage.job_name})
             results.append(StageRunResult(stage.job_name, partition, result.run_id, time.perf_counter() - start))
             if on_run is not None:
                 on_run(results[-1])
