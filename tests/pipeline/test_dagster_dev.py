@@ -2,54 +2,33 @@
 
 from __future__ import annotations
 
-import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.servers import default_signals, free_port, graphql, stop_process_group
 
 QUERY = "{ assetNodes { assetKey { path } } repositoriesOrError { ... on RepositoryConnection { nodes { sensors { name } } } } }"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _default_signals() -> None:
-    # Shells here may start us with SIGINT/SIGTERM ignored; dagster dev must be stoppable.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 def _query(port: int) -> dict | None:
-    request = urllib.request.Request(f"http://127.0.0.1:{port}/graphql", data=json.dumps({"query": QUERY}).encode(),
-                                     headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(request, timeout=5) as response:
-            return json.loads(response.read())
-    except (OSError, ValueError):
-        return None
+    return graphql(f"http://127.0.0.1:{port}", QUERY)
 
 
 @pytest.mark.slow
 def test_dagster_dev_shows_assets(tmp_path: Path) -> None:
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "DAGSTER_HOME": str(tmp_path / "dagster"), "CM3D_HOME": str(tmp_path / "cm3d")}
     (tmp_path / "dagster").mkdir()
     dagster = Path(sys.executable).with_name("dagster")
     proc = subprocess.Popen([str(dagster), "dev", "-w", "workspace.yaml", "-p", str(port), "-h", "127.0.0.1"], cwd=REPO_ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=(tmp_path / "dagster-dev.log").open("wb"),
-                            preexec_fn=_default_signals, start_new_session=True)
+                            preexec_fn=default_signals, start_new_session=True)
     try:
         deadline, answer = time.monotonic() + 120, None
         while time.monotonic() < deadline and proc.poll() is None:
@@ -64,18 +43,13 @@ def test_dagster_dev_shows_assets(tmp_path: Path) -> None:
         sensors = {s["name"] for repo in answer["data"]["repositoriesOrError"]["nodes"] for s in repo["sensors"]}
         assert "scene_log_sensor" in sensors
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)  # the process group we started, by its own PID
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+        stop_process_group(proc)
 
 
 def test_definitions_validate(tmp_path: Path) -> None:
     dagster = Path(sys.executable).with_name("dagster")
     env = {**os.environ, "DAGSTER_HOME": str(tmp_path), "CM3D_HOME": str(tmp_path / "cm3d")}
     done = subprocess.run([str(dagster), "definitions", "validate", "-w", "workspace.yaml"], cwd=REPO_ROOT, env=env,
-                          capture_output=True, text=True, timeout=120, preexec_fn=_default_signals)
+                          capture_output=True, text=True, timeout=120, preexec_fn=default_signals)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "passed validation" in done.stderr + done.stdout

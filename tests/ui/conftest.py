@@ -7,14 +7,10 @@ under CI (CI=true), where a missing browser is an install bug and fails.
 
 from __future__ import annotations
 
-import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +19,7 @@ from typing import TYPE_CHECKING
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.servers import default_signals, free_port, graphql, stop_process_group
 
 if TYPE_CHECKING:  # selenium is imported lazily: without it the tests skip instead of failing to collect
     from selenium.webdriver.remote.webdriver import WebDriver
@@ -65,40 +62,10 @@ def _require_browser() -> None:
         pytest.skip(message)
 
 
-def _free_port() -> int:
-    """A free TCP port on the loopback interface."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _default_signals() -> None:
-    """Restore SIGINT/SIGTERM: shells here may start us with them ignored, and the server must stop."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 def _asset_count(base_url: str) -> int:
     """How many asset nodes the server's GraphQL API lists (0 while it or its code location loads)."""
-    request = urllib.request.Request(f"{base_url}/graphql", data=json.dumps({"query": ASSETS_QUERY}).encode(),
-                                     headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(request, timeout=5) as response:
-            return len(json.loads(response.read()).get("data", {}).get("assetNodes") or [])
-    except (OSError, ValueError, AttributeError):
-        return 0
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    """Stop the process group led by the server we started (its PID): SIGTERM, then SIGKILL after 30 s."""
-    if proc.poll() is not None:
-        return
-    os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
+    answer = graphql(base_url, ASSETS_QUERY) or {}
+    return len((answer.get("data") or {}).get("assetNodes") or [])
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +85,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
 @pytest.fixture(scope="module")
 def dagster_ui(demo: Demo) -> Iterator[str]:
     """`dagster-webserver` over the demo's instance and folders on a free loopback port; its base URL."""
-    port = _free_port()
+    port = free_port()
     base_url = f"http://127.0.0.1:{port}"
     env = {**os.environ, "DAGSTER_HOME": str(demo.dagster_home), "CM3D_HOME": str(demo.root)}
     log_path = demo.root.parent / "dagster-webserver.log"
@@ -127,7 +94,7 @@ def dagster_ui(demo: Demo) -> Iterator[str]:
     with log_path.open("wb") as log:
         proc = subprocess.Popen([str(webserver), "-w", "workspace.yaml", "-h", "127.0.0.1", "-p", str(port)],
                                 cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                preexec_fn=_default_signals, start_new_session=True)
+                                preexec_fn=default_signals, start_new_session=True)
     try:
         deadline = time.monotonic() + READY_TIMEOUT_S
         while proc.poll() is None and time.monotonic() < deadline and _asset_count(base_url) == 0:
@@ -137,7 +104,7 @@ def dagster_ui(demo: Demo) -> Iterator[str]:
             pytest.fail(f"dagster-webserver did not list assets on {base_url} within {READY_TIMEOUT_S} s; log tail:\n{tail}")
         yield base_url
     finally:
-        _stop(proc)
+        stop_process_group(proc)
 
 
 @pytest.fixture(scope="module")
