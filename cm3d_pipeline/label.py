@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from collections import Counter
 from pathlib import Path
@@ -37,20 +36,16 @@ def run(args: argparse.Namespace) -> int:
 
     from cm3d_pipeline.labelstore import LabelStore
     from cm3d_pipeline.local_runs import run_scenes
-    from cm3d_pipeline.quiet import prepare_instance_home
-    from cm3d_pipeline.scenes import discover_logs
+    from cm3d_pipeline.quiet import instance_home
+    from cm3d_pipeline.scenes import select_scenes
     from resources.models import Detector2D, Segmenter
 
     log_dir = args.logs.expanduser().resolve()
     if not log_dir.is_dir():
         raise Cm3dError(f"--logs {log_dir} is not a folder")
-    found = discover_logs(log_dir)
+    found, scenes = select_scenes(log_dir, args.scenes)
     if not found:
         raise Cm3dError(f"--logs {log_dir} holds no <scene>.mcap logs")
-    scenes = [s for s in args.scenes.split(",") if s] if args.scenes else sorted(found)
-    unknown = [s for s in scenes if s not in found]
-    if unknown:
-        raise Cm3dError(f"scenes {unknown} have no log in {log_dir}; it has {sorted(found)}")
     try:
         overrides = json.loads(args.overrides)
     except ValueError as exc:
@@ -60,10 +55,9 @@ def run(args: argparse.Namespace) -> int:
     labeling = LabelingSettings.from_overrides(overrides)
     labeling.build()  # a bad field fails here, naming it, before any run
     label_dir = paths.label_dir(args.labels)
-    if not os.environ.get("DAGSTER_HOME"):
-        os.environ["DAGSTER_HOME"] = str(paths.data_root() / "dagster")
-        print(f"DAGSTER_HOME is not set: using {os.environ['DAGSTER_HOME']}")
-    prepare_instance_home(os.environ["DAGSTER_HOME"])  # created when missing, telemetry off when new
+    home, defaulted = instance_home()  # created when missing, telemetry off when new
+    if defaulted:
+        print(f"DAGSTER_HOME is not set: using {home}")
     instance = dg.DagsterInstance.get()
     models = {"detector": Detector2D(backend=args.detector, weights=args.detector_weights, device=args.device),
               "segmenter": Segmenter(backend=args.segmenter, weights=args.segmenter_weights, device=args.device),

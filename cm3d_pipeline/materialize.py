@@ -10,7 +10,6 @@ training assets are named with the command that runs them. A bad selection is on
 from __future__ import annotations
 
 import argparse
-import os
 
 from cm3d_pipeline import paths
 from cm3d_pipeline.errors import Cm3dError
@@ -28,8 +27,8 @@ def run(args: argparse.Namespace) -> int:
     from assets.checks import ASSET_CHECKS
     from assets.partitions import FRAMES, SCENES, register_scene_partitions, scene_frame_range_tags
     from cm3d_pipeline import definitions as d
-    from cm3d_pipeline.quiet import prepare_instance_home
-    from cm3d_pipeline.scenes import discover_logs
+    from cm3d_pipeline.quiet import instance_home
+    from cm3d_pipeline.scenes import select_scenes
     from cm3d_pipeline.sensors.reader import SceneLog
 
     graph = d.defs.resolve_asset_graph()
@@ -45,14 +44,8 @@ def run(args: argparse.Namespace) -> int:
     others = sorted(k.path[-1] for k, a in by_key.items() if a not in scene_level and a not in per_frame)
 
     log_dir = paths.log_dir()
-    found = discover_logs(log_dir)
-    scenes = [s for s in args.scenes.split(",") if s] if args.scenes else sorted(found)
-    unknown = [s for s in scenes if s not in found]
-    if unknown:
-        raise Cm3dError(f"scenes {unknown} have no log in {log_dir}; it has {sorted(found)}")
-    if not os.environ.get("DAGSTER_HOME"):
-        os.environ["DAGSTER_HOME"] = str(paths.data_root() / "dagster")
-    prepare_instance_home(os.environ["DAGSTER_HOME"])
+    found, scenes = select_scenes(log_dir, args.scenes)
+    instance_home()
     instance = dg.DagsterInstance.get()
     counts = {}
     for scene in scenes:

@@ -39,3 +39,13 @@ def prepare_instance_home(home: str | Path) -> Path:
     if not config.exists() or not config.read_text().strip():
         config.write_text(INSTANCE_YAML)
     return home
+
+
+def instance_home() -> tuple[Path, bool]:
+    """$DAGSTER_HOME, set to <data root>/dagster when unset, prepared; and whether it was unset."""
+    from cm3d_pipeline import paths
+
+    unset = not os.environ.get("DAGSTER_HOME")
+    if unset:
+        os.environ["DAGSTER_HOME"] = str(paths.data_root() / "dagster")
+    return prepare_instance_home(os.environ["DAGSTER_HOME"]), unset

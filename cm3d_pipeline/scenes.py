@@ -67,6 +67,20 @@ def discover_logs(directory: str | Path) -> dict[str, LogFile]:
     return found
 
 
+def select_scenes(directory: str | Path, names: str | None) -> tuple[dict[str, LogFile], list[str]]:
+    """The logs of `directory` and the chosen scenes: the comma-separated `names`, or every log.
+
+    Raises:
+        Cm3dError: a named scene has no log there (naming the ones it has).
+    """
+    found = discover_logs(directory)
+    scenes = [s for s in names.split(",") if s] if names else sorted(found)
+    unknown = [s for s in scenes if s not in found]
+    if unknown:
+        raise Cm3dError(f"scenes {unknown} have no log in {directory}; it has {sorted(found)}")
+    return found, scenes
+
+
 def build_manifest(log: SceneLog) -> dict:
     """What a scene holds: frames, cameras, time span and which optional parts are present."""
     info = log.info
