@@ -12,6 +12,7 @@ import pyarrow as pa
 
 from assets._frames import frames_by_scene
 from assets.partitions import frame_asset
+from assets.placement import GPU_OP_TAGS, GPU_POOL
 from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import PartitionError
@@ -50,7 +51,7 @@ def _overlay_metadata(label_store: LabelStoreRoot, asset: str, scene: str, index
     return meta
 
 
-@frame_asset("labeling_2d", code_version="1")
+@frame_asset("labeling_2d", code_version="1", pool=GPU_POOL, op_tags=GPU_OP_TAGS)
 def camera_detections(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, detector: Detector2D, label_store: LabelStoreRoot,
     scene_manifest: dict[str, dict],
@@ -72,7 +73,7 @@ def camera_detections(
     return versioned_output(context, out, stage_settings("camera_detections", {"detector": detector}))
 
 
-@frame_asset("labeling_2d", code_version="2", camera_detections=dg.AssetIn())
+@frame_asset("labeling_2d", code_version="2", pool=GPU_POOL, op_tags=GPU_OP_TAGS, camera_detections=dg.AssetIn())
 def camera_masks(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, segmenter: Segmenter, label_store: LabelStoreRoot,
     scene_manifest: dict[str, dict], camera_detections: dict[str, pa.Table],

@@ -1,7 +1,5 @@
 """Per-scene exports: the log plus pseudo-labels for Foxglove, and nuScenes results / GT JSON."""
 
-from pathlib import Path
-
 import dagster as dg
 
 from assets._frames import scene_boxes
@@ -9,16 +7,17 @@ from assets.evaluation import PREDICTIONS
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
 from cm3d_pipeline.exports.scene import export_scene
+from cm3d_pipeline.storage import StoragePath, as_path
 from resources.sensor_logs import SensorLogStore
 
 
 class SceneExportConfig(dg.Config):
-    """Where exports go: `export_dir`, or `<data root>/exports` when empty (resolved at run time)."""
+    """Where exports go: `export_dir` (a folder or URL), or `<data root>/exports` when empty (resolved at run time)."""
 
     export_dir: str = ""
 
-    def directory(self) -> Path:
-        return Path(self.export_dir).expanduser() if self.export_dir else paths.data_root() / "exports"
+    def directory(self) -> StoragePath:
+        return as_path(self.export_dir) if self.export_dir else paths.data_root() / "exports"
 
 
 @dg.asset(

@@ -53,13 +53,14 @@ def missing_frame_keys(existing: list[str], num_frames: int) -> list[str]:
 
 
 def frame_asset(group_name: str, *, code_version: str, with_manifest: bool = True, deps: list[str] | None = None,
-                **ins: dg.AssetIn):
+                pool: str | None = None, op_tags: dict[str, str] | None = None, **ins: dg.AssetIn):
     """The decorator of a per-frame asset: FRAMES partitions, one run per scene, and (by default)
     the scene_manifest of each frame's scene as an input, plus any other inputs and deps.
+    Model stages pass the "gpu" pool and their k8s step tags (assets/placement.py).
 
     `code_version` is required: bump it whenever the stage's output can change
     (tests/pipeline/test_stage_versions.py fails when an output changes under the same version).
     """
     manifest = {"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)} if with_manifest else {}
     return dg.asset(partitions_def=FRAMES, ins={**manifest, **ins}, deps=deps, code_version=code_version,
-                    group_name=group_name, backfill_policy=FRAME_BACKFILL, tags={FRAME_STAGE_TAG: ""})
+                    group_name=group_name, backfill_policy=FRAME_BACKFILL, tags={FRAME_STAGE_TAG: ""}, pool=pool, op_tags=op_tags)

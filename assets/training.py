@@ -18,6 +18,7 @@ import pyarrow as pa
 
 from assets._frames import frames_by_scene
 from assets.partitions import FRAME_BACKFILL, FRAME_KEYS, FRAMES, SCENE_OF_FRAME, SCENES
+from assets.placement import GPU_OP_TAGS, GPU_POOL
 from cm3d_pipeline.training import report
 from cm3d_pipeline.training.frames import FrameRef
 from cm3d_pipeline.training.self_training import DEFAULT_SCORE_THRESHOLD
@@ -29,7 +30,6 @@ from resources.sensor_logs import SensorLogStore
 from resources.training import DetectorTraining, LabelStoreRoot
 
 GROUP = "training"
-POOL = "gpu"
 CHAIN_TAG = "cm3d/training_chain"
 DEFAULT_BUDGETS = tuple(budget_name(p) for p in DEFAULT_BUDGETS_PCT)
 ALL = dg.AllPartitionMapping()
@@ -133,7 +133,7 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
         return doc
 
     @dg.asset(ins={"training_split": dg.AssetIn()}, deps=[dg.AssetDep(PSEUDO_LABELS, partition_mapping=ALL)],
-              code_version="1", group_name=GROUP, pool=POOL)
+              code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
     def pretrained_detector(context: dg.AssetExecutionContext, config: ModelRunConfig, training_split: dict,
                             sensor_logs: SensorLogStore, label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dg.Output:
         """CenterPoint trained on the pseudo-labels of every train frame (no copy-paste)."""
@@ -154,7 +154,7 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
         return dg.Output({budget: record}, data_version=dg.DataVersion(record["sha256"]), metadata=_model_metadata(record))
 
     budget_asset = dict(partitions_def=parts, deps=[dg.AssetDep(GROUND_TRUTH, partition_mapping=ALL)], code_version="1",
-                        group_name=GROUP, pool=POOL, backfill_policy=dg.BackfillPolicy.multi_run(1))
+                        group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS, backfill_policy=dg.BackfillPolicy.multi_run(1))
 
     @dg.asset(ins={"training_split": dg.AssetIn(), "pretrained_detector": dg.AssetIn()}, **budget_asset)
     def finetuned_detector(context: dg.AssetExecutionContext, config: ModelRunConfig, training_split: dict,
@@ -213,7 +213,7 @@ def _self_training_round(r: int, teacher: tuple[str, bool], budget: str) -> tupl
     teacher_name, teacher_partitioned = teacher
     mapping = dg.SpecificPartitionsPartitionMapping([budget]) if teacher_partitioned else None
 
-    @dg.asset(name=preds_name, partitions_def=FRAMES, code_version="1", group_name=GROUP, pool=POOL, backfill_policy=FRAME_BACKFILL,
+    @dg.asset(name=preds_name, partitions_def=FRAMES, code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS, backfill_policy=FRAME_BACKFILL,
               ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "training_split": dg.AssetIn(),
                    "teacher": dg.AssetIn(key=teacher_name, partition_mapping=mapping)})
     def predictions(context: dg.AssetExecutionContext, scene_manifest: dict, training_split: dict, teacher: dict,
@@ -253,7 +253,7 @@ def _self_training_round(r: int, teacher: tuple[str, bool], budget: str) -> tupl
                       "least the threshold plus the pseudo-labels no detection of the same class covers.")
 
     @dg.asset(name=model_name, ins={"training_split": dg.AssetIn(), "pretrained_detector": dg.AssetIn()},
-              deps=[dg.AssetDep(labels_name, partition_mapping=ALL)], code_version="1", group_name=GROUP, pool=POOL)
+              deps=[dg.AssetDep(labels_name, partition_mapping=ALL)], code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
     def model(context: dg.AssetExecutionContext, config: ModelRunConfig, training_split: dict, pretrained_detector: dict,
               sensor_logs: SensorLogStore, label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dg.Output:
         split = TrainingSplit.from_dict(training_split)
@@ -271,7 +271,7 @@ def _detector_eval(budgets: tuple[str, ...], st_budget: str, rounds: int) -> dg.
 
     @dg.asset(ins={"training_split": dg.AssetIn(), "pretrained_detector": dg.AssetIn(),
                    "finetuned_detector": dg.AssetIn(partition_mapping=ALL), "scratch_detector": dg.AssetIn(partition_mapping=ALL)},
-              deps=round_names, code_version="1", group_name=GROUP, pool=POOL)
+              deps=round_names, code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
     def detector_eval(context: dg.AssetExecutionContext, config: DetectorEvalRunConfig, training_split: dict,
                       pretrained_detector: dict, finetuned_detector: dict, scratch_detector: dict, sensor_logs: SensorLogStore,
                       label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dict:

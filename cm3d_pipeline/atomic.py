@@ -2,7 +2,8 @@
 
 Readers see the old file or the new one, never half a file, and a failed write leaves the old
 one. The temporary name honours the umask (unlike tempfile.mkstemp's 0600), so the renamed file
-gets the usual permissions.
+gets the usual permissions. A remote target (an fsspec URL path, cm3d_pipeline.storage) is
+uploaded whole in one request instead: the object under its final key is whole or absent.
 """
 
 from __future__ import annotations
@@ -20,8 +21,12 @@ def temporary_path(path: Path) -> Path:
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], Any]) -> Path:
-    """Call `write(tmp_path)` to produce the file, then rename it to `path`; return `path`."""
-    path = Path(path)
+    """Call `write(tmp_path)` to produce the file, then rename (or upload) it to `path`; return `path`."""
+    from cm3d_pipeline.storage import as_path, is_remote, write_whole
+
+    path = as_path(path)
+    if is_remote(path):
+        return write_whole(path, write)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
     try:

@@ -8,6 +8,8 @@ settings); `cm3d demo` writes one so the code location over a demo uses the demo
 Schedules: `relabel_schedule` (on; cron $CM3D_RELABEL_CRON, default nightly 02:00, at most
 $CM3D_RELABEL_MAX_SCENES scenes per tick, default 20) and `training_schedule` (off until turned
 on; cron $CM3D_TRAINING_CRON, default Sundays 04:00).
+Executor of launched runs: $CM3D_EXECUTOR (build_executor; docs/deploy.md). The discovery and
+frames sensors tick every $CM3D_DISCOVERY_INTERVAL_S seconds (default 30).
 """
 
 from __future__ import annotations
@@ -73,9 +75,45 @@ def build_resources(
     }
 
 
+EXECUTOR_ENV = "CM3D_EXECUTOR"
+MAX_STEPS_ENV = "CM3D_MAX_CONCURRENT_STEPS"
+
+
+def build_executor(kind: str | None = None) -> dg.ExecutorDefinition:
+    """The executor of runs launched from the code location: `kind`, else $CM3D_EXECUTOR, else multiprocess.
+
+    multiprocess: one process per step, forked from a server that imported the code location once
+      (forkserver preload: no per-step import of torch and Dagster), at most
+      $CM3D_MAX_CONCURRENT_STEPS steps at a time (default: the CPU count).
+    in_process: every step in the run's process.
+    k8s: dagster-k8s's k8s_job_executor (cm3d[k8s]), one Kubernetes Job per step; namespace,
+      image and per-step resources come from the run config (deploy/k8s-run-config.yaml) and the
+      model steps' `dagster-k8s/config` tags (assets/placement.py).
+    """
+    kind = (kind or os.environ.get(EXECUTOR_ENV) or "multiprocess").strip().lower()
+    if kind == "multiprocess":
+        config: dict = {"start_method": {"forkserver": {"preload_modules": ["cm3d_pipeline.definitions"]}}}
+        steps = os.environ.get(MAX_STEPS_ENV, "").strip()
+        if steps:
+            if not steps.isdigit():
+                raise ValueError(f"${MAX_STEPS_ENV}={steps!r} is not a whole number of steps")
+            config["max_concurrent"] = int(steps)
+        return dg.multiprocess_executor.configured(config, name="cm3d_multiprocess")
+    if kind == "in_process":
+        return dg.in_process_executor
+    if kind == "k8s":
+        try:
+            from dagster_k8s import k8s_job_executor
+        except ImportError as exc:
+            raise ImportError(f"${EXECUTOR_ENV}=k8s needs dagster-k8s: pip install 'cm3d[k8s]' ({exc})") from exc
+        return k8s_job_executor
+    raise ValueError(f"${EXECUTOR_ENV}={kind!r}: choose multiprocess, in_process or k8s")
+
+
 def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, object] | None = None) -> dg.Definitions:
     """The code location: labeling and training assets, their jobs, schedules, sensors and resources."""
     resources = resources or build_resources()
+    interval = int(os.environ.get("CM3D_DISCOVERY_INTERVAL_S", "30"))  # how often the sensors list logs / manifests
     schedules = [
         build_relabel_schedule(frames_job, FRAME_ASSETS, resources, cron=os.environ.get("CM3D_RELABEL_CRON", "0 2 * * *"),
                                max_scenes_per_tick=int(os.environ.get("CM3D_RELABEL_MAX_SCENES", "20")),
@@ -88,12 +126,13 @@ def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, o
         asset_checks=ASSET_CHECKS,
         schedules=schedules,
         sensors=[
-            build_scene_log_sensor(ingest_job),
-            build_scene_frames_sensor(frames_job),
+            build_scene_log_sensor(ingest_job, minimum_interval_seconds=interval),
+            build_scene_frames_sensor(frames_job, minimum_interval_seconds=interval),
             build_scene_rollup_sensor(frames_job, rollup_job),
             training_chain_sensor(training),
         ],
         resources=resources,
+        executor=build_executor(),
     )
 
 

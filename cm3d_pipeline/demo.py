@@ -1,7 +1,8 @@
 """`cm3d demo`: the offline end-to-end demo on synthetic scenes, run through Dagster.
 
-It generates seeded synthetic scenes into <out>/logs, registers them as partitions on a
-persistent local Dagster instance in <out>/dagster, materializes the whole labeling DAG for
+It generates seeded synthetic scenes into <out>/logs, registers them as partitions on the
+Dagster instance at $DAGSTER_HOME when it is set (e.g. a Postgres one, deploy/dagster.yaml),
+else on a persistent local instance in <out>/dagster, materializes the whole labeling DAG for
 every frame (2D detections and masks, sweeps, cuboids, NMS, BEV boxes, late fusion), the
 per-scene metrics and exports, and prints what was produced. The 2D detector is the ORACLE
 (projected ground truth with noise and misses): the offline COCO detector cannot see the
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import time
 from pathlib import Path
@@ -50,11 +52,11 @@ def run(args: argparse.Namespace) -> int:
     if args.scenes < 1:
         raise SystemExit("cm3d demo: --scenes must be at least 1")
     out = (args.out or paths.data_root() / "demo").expanduser().resolve()
-    log_dir, label_dir, dagster_home = out / "logs", out / "labels", out / "dagster"
+    log_dir, label_dir = out / "logs", out / "labels"
     for folder in (log_dir, label_dir):  # the demo's own outputs; regenerated from the seed
         if folder.exists():
             shutil.rmtree(folder)
-    prepare_instance_home(dagster_home)
+    dagster_home = prepare_instance_home(os.environ.get("DAGSTER_HOME") or out / "dagster")
 
     config = SynthConfig().with_overrides(num_keyframes=args.keyframes)
     start = time.perf_counter()
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     results = run_scenes(instance, log_dir, label_dir, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
     print(f"labeled {sum(r.num_frames for r in results)} keyframes through Dagster in {time.perf_counter() - start:.1f} s "
-          "(2D detector: ORACLE, projected ground truth with noise)")
+          f"(2D detector: ORACLE, projected ground truth with noise); runs in the instance at {dagster_home}")
     store = LabelStore(label_dir)
     for result in results:
         manifest = store.read("scene_manifest", result.scene)

@@ -11,15 +11,15 @@ import argparse
 import json
 import time
 from collections import Counter
-from pathlib import Path
 
 from cm3d_pipeline import paths
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.storage import as_path, exists_dir, is_remote
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--logs", type=Path, required=True, help="folder of <scene>.mcap logs")
-    parser.add_argument("--labels", type=Path, default=None, help="label store (default: $CM3D_HOME/labels)")
+    parser.add_argument("--logs", required=True, help="folder or URL prefix (s3://bucket/logs) of <scene>.mcap logs")
+    parser.add_argument("--labels", default=None, help="label store: a folder or URL prefix (default: $CM3D_HOME/labels)")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log in --logs)")
     parser.add_argument("--detector", choices=("coco-ssd", "grounding-dino", "owlv2", "oracle"), default="coco-ssd",
                         help="2D detector (default coco-ssd, offline; oracle = projected ground truth, synthetic data only)")
@@ -40,9 +40,10 @@ def run(args: argparse.Namespace) -> int:
     from cm3d_pipeline.scenes import select_scenes
     from resources.models import Detector2D, Segmenter
 
-    log_dir = args.logs.expanduser().resolve()
-    if not log_dir.is_dir():
-        raise Cm3dError(f"--logs {log_dir} is not a folder")
+    log_dir = as_path(args.logs)
+    log_dir = log_dir if is_remote(log_dir) else log_dir.resolve()
+    if not exists_dir(log_dir):
+        raise Cm3dError(f"--logs {log_dir} is not a folder or bucket prefix")
     found, scenes = select_scenes(log_dir, args.scenes)
     if not found:
         raise Cm3dError(f"--logs {log_dir} holds no <scene>.mcap logs")

@@ -4,6 +4,8 @@ Layout: `<root>/<asset>/<scene>/<frame>.<ext>` for per-frame values and
 `<root>/<asset>/<scene>/scene.<ext>` for scene-level values, `<root>/<asset>/all.<ext>` for
 unpartitioned ones. Arrow tables are Parquet, dicts and lists JSON, numpy arrays .npy, bytes
 .bin. Model stages read labels here directly instead of through thousands of IO-manager loads.
+The root may be a local folder or an fsspec URL (s3://bucket/labels, cm3d_pipeline.storage);
+each value is one file or object, written whole or not at all.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import pyarrow.parquet as pq
 
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.storage import StoragePath, as_path, list_dir, open_for_reading
 
 SCENE_LEVEL = "scene"
 UNPARTITIONED = "all"
@@ -48,17 +51,17 @@ def _json_default(obj: Any) -> Any:
 
 
 class LabelStore:
-    """Files of stage outputs under one root directory (local paths)."""
+    """Files of stage outputs under one root: a local directory or an object-store prefix."""
 
     def __init__(self, root: str | Path) -> None:
-        self.root = Path(root)
+        self.root: StoragePath = as_path(root)
 
-    def _stem(self, asset: str, scene: str | None, frame: str | None) -> Path:
+    def _stem(self, asset: str, scene: str | None, frame: str | None) -> StoragePath:
         if scene is None:
             return self.root / asset / UNPARTITIONED
         return self.root / asset / scene / (frame if frame is not None else SCENE_LEVEL)
 
-    def find(self, asset: str, scene: str | None = None, frame: str | None = None) -> Path | None:
+    def find(self, asset: str, scene: str | None = None, frame: str | None = None) -> StoragePath | None:
         """The stored file of a value, or None when it was never written."""
         stem = self._stem(asset, scene, frame)
         for ext in _EXTENSIONS:
@@ -67,7 +70,7 @@ class LabelStore:
                 return candidate
         return None
 
-    def write(self, asset: str, value: Any, scene: str | None = None, frame: str | None = None) -> Path:
+    def write(self, asset: str, value: Any, scene: str | None = None, frame: str | None = None) -> StoragePath:
         """Store one value atomically, replacing any earlier one (of any type) at that place."""
         stem = self._stem(asset, scene, frame)
         if isinstance(value, pa.Table):
@@ -83,8 +86,8 @@ class LabelStore:
         atomic_write(path, writer)
         for ext in _EXTENSIONS:
             other = stem.with_suffix(ext)
-            if other != path:
-                other.unlink(missing_ok=True)
+            if other != path and other.exists():
+                other.unlink()
         return path
 
     def read(self, asset: str, scene: str | None = None, frame: str | None = None) -> Any:
@@ -98,31 +101,31 @@ class LabelStore:
         if path is None:
             raise LabelStoreError(f"{where}: nothing stored under {self._stem(asset, scene, frame)}.*; materialize it first")
         try:
-            if path.suffix == ".parquet":
-                return pq.read_table(path)
-            if path.suffix == ".json":
-                return json.loads(path.read_text())
-            if path.suffix == ".npy":
-                return np.load(path, allow_pickle=False)
-            return path.read_bytes()
+            with open_for_reading(path) as f:
+                if path.suffix == ".parquet":
+                    return pq.read_table(f)
+                if path.suffix == ".json":
+                    return json.loads(f.read())
+                if path.suffix == ".npy":
+                    return np.load(f, allow_pickle=False)
+                return f.read()
         except (OSError, ValueError, pa.ArrowException) as exc:
             raise LabelStoreError(f"{where}: cannot read {path} ({type(exc).__name__}: {exc})") from exc
 
     def frames(self, asset: str, scene: str) -> list[str]:
         """Frame keys stored for one asset and scene, sorted."""
-        directory = self.root / asset / scene
-        if not directory.is_dir():
-            return []
-        keys = {p.stem for p in directory.iterdir() if p.suffix in _EXTENSIONS and not p.name.startswith(".")}
+        entries = list_dir(self.root / asset / scene)
+        keys = {e.path.stem for e in entries if not e.is_dir and e.path.suffix in _EXTENSIONS and not e.path.name.startswith(".")}
         keys.discard(SCENE_LEVEL)
         return sorted(keys)
 
     def scenes(self, asset: str) -> list[str]:
         """Scenes with anything stored for an asset, sorted."""
-        directory = self.root / asset
-        if not directory.is_dir():
-            return []
-        return sorted(p.name for p in directory.iterdir() if p.is_dir())
+        return sorted(e.path.name for e in list_dir(self.root / asset) if e.is_dir)
+
+    def assets(self) -> list[str]:
+        """Assets with anything stored (folders under the root that are not hidden or `_`-prefixed), sorted."""
+        return sorted(e.path.name for e in list_dir(self.root) if e.is_dir and not e.path.name.startswith((".", "_")))
 
     def iter_frames(self, asset: str, scene: str) -> Iterator[tuple[str, Any]]:
         """(frame key, value) of every stored frame of a scene, in frame order."""

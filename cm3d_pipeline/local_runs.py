@@ -17,6 +17,7 @@ import dagster as dg
 
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
+from cm3d_pipeline.storage import as_path
 
 logger = logging.getLogger(__name__)
 
@@ -77,7 +78,7 @@ def run_scenes(
     if labeling_overrides:
         res["labeling"] = LabelingSettings.from_overrides(labeling_overrides)
     quiet = quiet_run_config(log_level)
-    exports = Path(export_dir) if export_dir is not None else Path(label_root).parent / "exports"
+    exports = as_path(export_dir) if export_dir is not None else as_path(label_root).parent / "exports"
     rollup_config = {**quiet, "ops": {"scene_export": {"config": {"export_dir": str(exports)}}}}
 
     def materialize(selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:

@@ -1,4 +1,4 @@
-"""Quiet by default: no Dagster beta/preview warnings, alembic migration lines or telemetry.
+"""Quiet by default: no Dagster beta/preview warnings, alembic migration or AWS credential lines, no telemetry.
 
 `cm3d -v` and CM3D_VERBOSE=1 (for the code location) show them again.
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 # Dagster's BetaWarning / PreviewWarning / SupersessionWarning, matched by message so that
 # quieting does not import Dagster.
 _DAGSTER_WARNINGS = (r".*is currently in (beta|preview)", r".*has been superseded", r".*is deprecated and will be removed")
-_NOISY_LOGGERS = ("alembic", "alembic.runtime.migration")
+_NOISY_LOGGERS = ("alembic", "alembic.runtime.migration", "botocore", "aiobotocore", "s3fs")
 INSTANCE_YAML = "telemetry:\n  enabled: false\n"
 
 

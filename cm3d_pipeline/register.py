@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import argparse
 import os
-from pathlib import Path
 
 from cm3d_pipeline import paths
 from cm3d_pipeline.quiet import prepare_instance_home
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--logs", type=Path, default=None, help="folder of <scene>.mcap logs (default: $CM3D_HOME/logs)")
+    parser.add_argument("--logs", default=None, help="folder or URL prefix of <scene>.mcap logs (default: $CM3D_HOME/logs)")
 
 
 def run(args: argparse.Namespace) -> int:

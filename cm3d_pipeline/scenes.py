@@ -13,6 +13,7 @@ from pathlib import Path
 from cm3d_pipeline.errors import Cm3dError, PartitionError
 from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.sensors import topics
+from cm3d_pipeline.storage import StoragePath, as_path, exists_dir, list_dir
 
 FRAME_KEY_WIDTH = 3
 MAX_FRAMES = 10**FRAME_KEY_WIDTH
@@ -35,35 +36,32 @@ def frame_index(key: str) -> int:
 
 @dataclass(frozen=True)
 class LogFile:
-    """A sensor log found on disk, with what identifies a version of it."""
+    """A sensor log found in a log folder or bucket prefix, with what identifies a version of it."""
 
     scene: str
-    path: Path
+    path: StoragePath
     size: int
-    mtime_ns: int
-
-    @property
-    def version(self) -> str:
-        return f"{self.size}-{self.mtime_ns}"
+    version: str  # size and mtime (local files) or size and ETag (objects): changes when the file does
 
 
 def discover_logs(directory: str | Path) -> dict[str, LogFile]:
-    """All `<scene>.mcap` logs in `directory` (not recursive; hidden and partial files ignored).
+    """All `<scene>.mcap` logs in `directory`, a folder or an fsspec URL prefix (not recursive;
+    hidden and partial files ignored), listed in one call.
 
     Raises:
         Cm3dError: the directory does not exist, or a file name is not a valid scene name.
     """
-    directory = Path(directory)
-    if not directory.is_dir():
+    directory = as_path(directory)
+    if not exists_dir(directory):
         raise Cm3dError(f"sensor-log directory {directory} does not exist")
     found: dict[str, LogFile] = {}
-    for path in sorted(directory.glob("*.mcap")):
-        if path.name.startswith("."):
+    for entry in list_dir(directory):
+        path = entry.path
+        if entry.is_dir or path.suffix != ".mcap" or path.name.startswith("."):
             continue
         if not _SCENE_NAME.match(path.stem):
             raise Cm3dError(f"{path}: the file name must be a scene name of letters, digits, '_', '-', '.'")
-        stat = path.stat()
-        found[path.stem] = LogFile(path.stem, path, stat.st_size, stat.st_mtime_ns)
+        found[path.stem] = LogFile(path.stem, path, entry.size, entry.version)
     return found
 
 

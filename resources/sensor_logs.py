@@ -1,30 +1,29 @@
 """The sensor-log store resource: where scenes' MCAP logs live and how to open them."""
 
 
-from pathlib import Path
-
 import dagster as dg
 
 from cm3d_pipeline import paths
 from cm3d_pipeline.errors import PartitionError
 from cm3d_pipeline.scenes import LogFile, discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
+from cm3d_pipeline.storage import StoragePath
 
 
 class SensorLogStore(dg.ConfigurableResource):
-    """A directory of `<scene>.mcap` logs (default: $CM3D_HOME/logs, else ~/.cm3d/logs)."""
+    """A folder or URL prefix (s3://bucket/logs) of `<scene>.mcap` logs (default: $CM3D_HOME/logs, else ~/.cm3d/logs)."""
 
     log_dir: str = ""
 
     @property
-    def directory(self) -> Path:
+    def directory(self) -> StoragePath:
         return paths.log_dir(self.log_dir or None)
 
     def discover(self) -> dict[str, LogFile]:
         """All logs in the directory, by scene name."""
         return discover_logs(self.directory)
 
-    def path(self, scene: str) -> Path:
+    def path(self, scene: str) -> StoragePath:
         """The log file of a scene (raises PartitionError when there is none)."""
         path = self.directory / f"{scene}.mcap"
         if not path.is_file():

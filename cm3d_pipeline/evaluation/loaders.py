@@ -31,6 +31,7 @@ from cm3d_pipeline.classes import CLASSES
 from cm3d_pipeline.evaluation.boxset import BoxSet, yaw_from_quaternions
 from cm3d_pipeline.evaluation.config import ATTRIBUTE_NAMES
 from cm3d_pipeline.evaluation.errors import EvaluationInputError
+from cm3d_pipeline.storage import as_path, open_for_reading
 
 EGO_TOLERANCE_M = 1e-6  # per-box ego_translation must equal the sample's to this tolerance
 
@@ -47,8 +48,8 @@ class LoadedBoxes:
 def read_json(path: str | Path) -> Any:
     """Parse a JSON file; errors name the file (and line and column for syntax errors)."""
     try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
+        with open_for_reading(as_path(path)) as f:
+            return json.loads(f.read().decode("utf-8"))
     except FileNotFoundError:
         raise EvaluationInputError(path, "file not found") from None
     except json.JSONDecodeError as exc:

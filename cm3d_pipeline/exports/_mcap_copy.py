@@ -9,6 +9,8 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from cm3d_pipeline.storage import as_path, open_for_reading
+
 # As the cm3d sensor-log writer (docs/sensor-log-format.md): zstd, 4 MiB chunks, all indexes.
 CHUNK_SIZE = 4 << 20
 
@@ -41,7 +43,7 @@ def copy_with_channel(
         The number of messages copied from `src`.
     """
     extra = sorted(messages, key=lambda m: m[0])
-    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+    with open_for_reading(as_path(src)) as f_in, open(dst, "wb") as f_out:
         reader = make_reader(f_in)
         header = reader.get_header()
         summary = reader.get_summary()

@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
+from cm3d_pipeline.storage import as_path
+
 if TYPE_CHECKING:
     import pyarrow as pa
 
@@ -30,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the `cm3d export` options on `parser`."""
     parser.add_argument("--format", required=True, choices=("nuscenes", "foxglove"), dest="export_format",
                         help="nuscenes: results JSON (+ ground-truth JSON); foxglove: the log plus a /pseudo_labels topic")
-    parser.add_argument("--labels", required=True, metavar="LABEL_ROOT", help="the label store's root folder")
+    parser.add_argument("--labels", required=True, metavar="LABEL_ROOT", help="the label store's root: a folder or URL (s3://bucket/labels)")
     parser.add_argument("--logs", metavar="LOG_DIR",
                         help="folder of <scene>.mcap logs (needed for foxglove; for nuscenes, the ground-truth "
                              "source when scene_ground_truth is not stored)")
@@ -52,7 +54,7 @@ def run(args: argparse.Namespace, *, stream: TextIO | None = None) -> int:
     store = LabelStore(args.labels)
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else store.scenes(args.asset)
     if not scenes:
-        raise ExportError(Path(args.labels) / args.asset, "no scene has stored boxes; materialize the asset first")
+        raise ExportError(as_path(args.labels) / args.asset, "no scene has stored boxes; materialize the asset first")
     if args.export_format == "foxglove" and not args.logs:
         raise ExportError("cm3d export", "--format foxglove needs --logs LOG_DIR (the input sensor logs)")
     for scene in scenes:
@@ -77,7 +79,7 @@ def _export_scene(store: LabelStore, scene: str, args: argparse.Namespace) -> li
         raise ExportError(f"scene {scene}", f"asset {args.asset} holds no box tables (frames {wrong[:5]})")
     boxes = scene_boxes(args.asset, manifest, frames)
     if args.export_format == "foxglove":
-        log_path = Path(args.logs) / f"{scene}.mcap"
+        log_path = as_path(args.logs) / f"{scene}.mcap"
         return [export_foxglove(log_path, boxes, layout.foxglove_path(args.out, scene))]
     written = export_nuscenes(boxes, manifest, args.out, gt=_ground_truth(store, scene, manifest, args.logs))
     return [written.results_json] + ([written.gt_json] if written.gt_json is not None else [])
@@ -97,6 +99,6 @@ def _ground_truth(store: LabelStore, scene: str, manifest: dict, log_dir: str | 
         logger.warning("scene %s: no scene_ground_truth stored and no --logs given; %s not written", scene,
                        f"{scene}_gt.json")
         return None
-    with SceneLog(Path(log_dir) / f"{scene}.mcap") as log:
+    with SceneLog(as_path(log_dir) / f"{scene}.mcap") as log:
         tables = [log.keyframe(i).annotations for i in range(log.num_keyframes)]
     return pa.concat_tables([t for t in tables if t is not None])

@@ -26,6 +26,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from cm3d_pipeline.atomic import atomic_write
+from cm3d_pipeline.storage import as_path, is_remote, open_for_reading
 from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes
 from cm3d_pipeline.errors import SensorLogError
 from cm3d_pipeline.exports._boxes import check_boxes
@@ -64,8 +65,9 @@ def export_foxglove(log_path: str | Path, boxes: pa.Table, out_path: str | Path,
         ExportError: the boxes do not fit the log (unknown scene or frame, non-finite
             geometry, missing columns), the log already has `topic`, or `out_path` is the input.
     """
-    log_path, out_path = Path(log_path), Path(out_path)
-    if out_path.resolve() == log_path.resolve():
+    log_path, out_path = as_path(log_path), as_path(out_path)
+    remote = is_remote(out_path) or is_remote(log_path)
+    if (str(out_path) == str(log_path)) if remote else out_path.resolve() == log_path.resolve():
         raise ExportError(out_path, "the export would overwrite its own input log; choose another folder")
     with SceneLog(log_path) as log:
         if topic in log.topics:
@@ -172,14 +174,14 @@ def read_pseudo_labels(path: str | Path, *, topic: str = PSEUDO_LABELS_TOPIC, sc
         SensorLogError: the file is not a valid cm3d log, lacks `topic`, or an update's time is
             not a keyframe time.
     """
-    path = Path(path)
+    path = as_path(path)
     with SceneLog(path) as log:
         if topic not in log.topics:
             raise SensorLogError(path, "the file has no pseudo-label topic", topic=topic)
         frame_of = {kf.lidar_timestamp_ns: kf.index for kf in log.info.keyframes}
         scene = scene if scene is not None else log.name
     cols: dict[str, list] = {name: [] for name in BOX_SCHEMA.names}
-    with open(path, "rb") as f:
+    with open_for_reading(path) as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _schema, _channel, message, update in reader.iter_decoded_messages(topics=[topic]):
             if message.log_time not in frame_of:

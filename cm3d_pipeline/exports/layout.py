@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cm3d_pipeline.storage import as_path
+
 FOXGLOVE_SUFFIX = "_pseudo_labels.mcap"
 RESULTS_SUFFIX = "_results.json"
 GT_SUFFIX = "_gt.json"
@@ -14,14 +16,14 @@ def foxglove_path(out_dir: str | Path, scene: str) -> Path:
 
     Not `<scene>.mcap`, so that an export folder never looks like a log folder to discovery.
     """
-    return Path(out_dir) / f"{scene}{FOXGLOVE_SUFFIX}"
+    return as_path(out_dir) / f"{scene}{FOXGLOVE_SUFFIX}"
 
 
 def results_path(out_dir: str | Path, scene: str) -> Path:
     """`<out_dir>/<scene>_results.json`: the pseudo-labels in nuScenes results JSON."""
-    return Path(out_dir) / f"{scene}{RESULTS_SUFFIX}"
+    return as_path(out_dir) / f"{scene}{RESULTS_SUFFIX}"
 
 
 def gt_path(out_dir: str | Path, scene: str) -> Path:
     """`<out_dir>/<scene>_gt.json`: the scene's ground truth in the `cm3d eval --gt` format."""
-    return Path(out_dir) / f"{scene}{GT_SUFFIX}"
+    return as_path(out_dir) / f"{scene}{GT_SUFFIX}"

@@ -8,7 +8,6 @@ overlap that keyframe's time window.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Literal
 
@@ -23,6 +22,7 @@ from cm3d_pipeline.boxes import boxes_table
 from cm3d_pipeline.errors import SensorLogError
 from cm3d_pipeline.geometry import make_transform, quat_to_yaw
 from cm3d_pipeline.sensors import topics
+from cm3d_pipeline.storage import as_path, open_for_reading
 from cm3d_pipeline.sensors.records import (
     CameraImage,
     CameraInfo,
@@ -49,7 +49,7 @@ class SceneLog:
     """One scene's MCAP log, opened for random access.
 
     Args:
-        path: the .mcap file.
+        path: the .mcap file: a local path or an fsspec URL (read by range requests).
 
     Raises:
         SensorLogError: the file is missing, truncated, corrupt, or lacks a required topic,
@@ -57,11 +57,11 @@ class SceneLog:
     """
 
     def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
+        self.path = as_path(path)
         if not self.path.is_file():
             raise SensorLogError(self.path, "no such sensor log")
         self._check_magic()
-        self._file = open(self.path, "rb")
+        self._file = open_for_reading(self.path)
         try:
             self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
             self._summary = self._reader.get_summary()
@@ -79,9 +79,9 @@ class SceneLog:
 
     # -- opening and validation ---------------------------------------------------------------
     def _check_magic(self) -> None:
-        size = os.path.getsize(self.path)
+        size = self.path.stat().st_size
         n = len(topics.MCAP_MAGIC)
-        with open(self.path, "rb") as f:
+        with open_for_reading(self.path) as f:
             head = f.read(n)
             if size < 2 * n:
                 raise SensorLogError(self.path, f"file is {size} bytes, too short to be an MCAP log")

@@ -29,7 +29,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the `cm3d train` options."""
     from cm3d_pipeline.training.config import preset_names
 
-    parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder of <scene>.mcap sensor logs")
+    parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder or URL (s3://bucket/logs) of <scene>.mcap sensor logs")
     parser.add_argument("--labels", required=True, metavar="LABEL_ROOT", help="the label store holding the targets")
     parser.add_argument("--targets", required=True, metavar="ASSET",
                         help="per-frame box asset to learn, e.g. fused_pseudo_labels or ground_truth_boxes")
@@ -156,7 +156,7 @@ def _launch_torchrun(nproc: int) -> int:
 def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the `cm3d predict` options."""
     parser.add_argument("--checkpoint", required=True, metavar="CKPT", help="a checkpoint written by cm3d train")
-    parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder of <scene>.mcap sensor logs")
+    parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder or URL (s3://bucket/logs) of <scene>.mcap sensor logs")
     parser.add_argument("--labels", metavar="LABEL_ROOT",
                         help="the label store (needed when the model reads the stored lidar_sweeps)")
     parser.add_argument("--scenes", metavar="A,B", help="comma-separated scenes (default: every log in LOG_DIR)")

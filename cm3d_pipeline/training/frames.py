@@ -26,6 +26,7 @@ from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.scenes import frame_key
 from cm3d_pipeline.sensors.reader import SceneLog
+from cm3d_pipeline.storage import as_path, list_dir
 from cm3d_pipeline.training.config import DataConfig
 from cm3d_pipeline.training.errors import TrainingDataError
 
@@ -97,13 +98,13 @@ class FrameReader:
     workers (each reopens what it needs).
 
     Args:
-        log_dir: the sensor-log folder.
+        log_dir: the sensor-log folder (a path or URL).
         data: points source, sweeps, ego-body radius.
         labels: the label store, needed when `data.points_source` is "lidar_sweeps".
     """
 
     def __init__(self, log_dir: str | Path, data: DataConfig, labels: LabelStore | None = None) -> None:
-        self.log_dir = Path(log_dir)
+        self.log_dir = as_path(log_dir)
         self.data = data
         self.labels = labels
         self._logs: dict[str, SceneLog] = {}
@@ -223,13 +224,11 @@ def boxes_from_lidar(boxes: NDArray, T_global_from_lidar: NDArray) -> NDArray:
 
 def stored_box_assets(store: LabelStore) -> list[str]:
     """Assets in the label store that hold per-frame box tables (Parquet files)."""
-    if not store.root.is_dir():
-        return []
     out = []
-    for asset_dir in sorted(p for p in store.root.iterdir() if p.is_dir()):
-        scenes = store.scenes(asset_dir.name)
-        if scenes and any(f.suffix == ".parquet" and f.stem != "scene" for f in (asset_dir / scenes[0]).iterdir()):
-            out.append(asset_dir.name)
+    for asset in store.assets():
+        scenes = store.scenes(asset)
+        if scenes and any(e.path.suffix == ".parquet" and e.path.stem != "scene" for e in list_dir(store.root / asset / scenes[0])):
+            out.append(asset)
     return out
 
 

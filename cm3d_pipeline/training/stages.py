@@ -13,7 +13,9 @@ from typing import Any, Mapping, Sequence
 
 import pyarrow as pa
 
+from cm3d_pipeline import paths
 from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.storage import as_path, is_remote
 from cm3d_pipeline.training.config import TrainingConfig
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef
@@ -31,8 +33,13 @@ GROUND_TRUTH = "ground_truth_boxes"
 
 
 def model_dirs(label_root: str | Path, asset: str, partition: str | None) -> tuple[Path, Path]:
-    """(run folder, published-checkpoint folder) of a model asset's partition."""
-    base = Path(label_root) / MODELS_DIR / asset
+    """(run folder, published-checkpoint folder) of a model asset's partition.
+
+    Beside the labels when they are on a local or shared filesystem; under <data root>/_models
+    when the label store is an object store (checkpoints are resumed and loaded as local files).
+    """
+    root = as_path(label_root)
+    base = (paths.data_root() if is_remote(root) else root) / MODELS_DIR / asset
     return base / "runs" / (partition or "all"), base / "checkpoints"
 
 

@@ -16,6 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.storage import as_path
 from cm3d_pipeline.training.config import TrainingConfig
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef, FrameTargets, TargetStats, load_targets, training_frames
@@ -85,7 +86,7 @@ def build_training_set(log_dir: str | Path, label_root: str | Path, asset: str, 
         dropped = f"; boxes dropped by class: {dict(stats.dropped_by_class)}" if stats.dropped_by_class else ""
         raise TrainingDataError(f"target asset {asset!r}: none of the {len(chosen)} frames has a box of the detector's "
                                 f"classes ({', '.join(config.classes)}){dropped}")
-    description = {"asset": asset, "label_root": str(Path(label_root)), "log_dir": str(Path(log_dir)), **stats.to_dict()}
+    description = {"asset": asset, "label_root": str(as_path(label_root)), "log_dir": str(as_path(log_dir)), **stats.to_dict()}
     if stats.dropped_by_class:
         logger.info("target asset %s: dropped boxes of classes outside the detector: %s", asset, dict(stats.dropped_by_class))
     return TrainingSet(chosen, targets, reader, stats, description)
