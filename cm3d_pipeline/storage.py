@@ -24,9 +24,11 @@ _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
 # files another step wrote since.
 _NO_LISTINGS_CACHE = {"s3": {"use_listings_cache": False}, "s3a": {"use_listings_cache": False},
                       "gs": {"use_listings_cache": False}, "gcs": {"use_listings_cache": False}}
-# Remote sensor logs are read in blocks of this size (the MCAP reader seeks to the summary and
-# then to each chunk it needs), so a keyframe costs a few range requests, not the whole file.
-READ_BLOCK_BYTES = 4 * 1024 * 1024
+# Remote files are read in blocks of this size, the most recent READ_CACHE_BLOCKS kept (an LRU
+# block cache: the MCAP reader jumps between the summary at the end and the chunks it needs), so
+# a keyframe costs a few range requests, not the whole file.
+READ_BLOCK_BYTES = 1024 * 1024
+READ_CACHE_BLOCKS = 32
 
 StoragePath = Union[Path, Any]  # pathlib.Path, or upath.UPath for URLs
 
@@ -84,7 +86,8 @@ def open_for_reading(path: StoragePath):
     """A seekable binary file; remote files are read by range requests of READ_BLOCK_BYTES."""
     if not is_remote(path):
         return open(path, "rb")
-    return path.fs.open(path.path, "rb", block_size=READ_BLOCK_BYTES, cache_type="readahead")
+    return path.fs.open(path.path, "rb", block_size=READ_BLOCK_BYTES, cache_type="blockcache",
+                        cache_options={"maxblocks": READ_CACHE_BLOCKS})
 
 
 @dataclass(frozen=True)
