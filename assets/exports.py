@@ -7,17 +7,17 @@ from assets.evaluation import PREDICTIONS
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
 from cm3d_pipeline.exports.scene import export_scene
-from cm3d_pipeline.storage import StoragePath, as_path
+from cm3d_pipeline.storage import StoragePath
 from resources.sensor_logs import SensorLogStore
 
 
 class SceneExportConfig(dg.Config):
-    """Where exports go: `export_dir` (a folder or URL), or `<data root>/exports` when empty (resolved at run time)."""
+    """Where exports go: `export_dir` (a folder or URL), else $CM3D_EXPORTS, else `<data root>/exports` (resolved at run time)."""
 
     export_dir: str = ""
 
     def directory(self) -> StoragePath:
-        return as_path(self.export_dir) if self.export_dir else paths.data_root() / "exports"
+        return paths.export_dir(self.export_dir or None)
 
 
 @dg.asset(

@@ -1,8 +1,9 @@
 """The Dagster code location of cm3d: every asset, job, sensor and resource meets here.
 
 `dagster dev -w workspace.yaml` loads `defs`. Paths come from the resources' fields, which
-default to $CM3D_HOME/logs and $CM3D_HOME/labels (CM3D_HOME defaults to ~/.cm3d), resolved
-when a run or tick uses them. Models default to the offline backends (coco-ssd, grabcut).
+default to $CM3D_LOGS / $CM3D_LABELS (folders or URLs such as s3://bucket/logs), else
+$CM3D_HOME/logs and $CM3D_HOME/labels (CM3D_HOME defaults to ~/.cm3d), resolved when a run or
+tick uses them. Models default to the offline backends (coco-ssd, grabcut).
 A data root may hold `resources.json` (resources/settings_file.py: detector, segmenter, labeling
 settings); `cm3d demo` writes one so the code location over a demo uses the demo's models.
 Schedules: `relabel_schedule` (on; cron $CM3D_RELABEL_CRON, default nightly 02:00, at most

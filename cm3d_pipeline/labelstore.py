@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError
-from cm3d_pipeline.storage import StoragePath, as_path, list_dir, open_for_reading
+from cm3d_pipeline.storage import StoragePath, as_path, existing_with_suffixes, list_dir, open_for_reading
 
 SCENE_LEVEL = "scene"
 UNPARTITIONED = "all"
@@ -63,12 +63,8 @@ class LabelStore:
 
     def find(self, asset: str, scene: str | None = None, frame: str | None = None) -> StoragePath | None:
         """The stored file of a value, or None when it was never written."""
-        stem = self._stem(asset, scene, frame)
-        for ext in _EXTENSIONS:
-            candidate = stem.with_suffix(ext)
-            if candidate.exists():
-                return candidate
-        return None
+        found = existing_with_suffixes(self._stem(asset, scene, frame), _EXTENSIONS)
+        return found[0] if found else None
 
     def write(self, asset: str, value: Any, scene: str | None = None, frame: str | None = None) -> StoragePath:
         """Store one value atomically, replacing any earlier one (of any type) at that place."""
@@ -84,10 +80,8 @@ class LabelStore:
         else:
             raise LabelStoreError(f"asset {asset}: cannot store a {type(value).__name__} (use an Arrow table, dict, list, ndarray or bytes)")
         atomic_write(path, writer)
-        for ext in _EXTENSIONS:
-            other = stem.with_suffix(ext)
-            if other != path and other.exists():
-                other.unlink()
+        for other in existing_with_suffixes(stem, tuple(e for e in _EXTENSIONS if e != path.suffix)):
+            other.unlink()
         return path
 
     def read(self, asset: str, scene: str | None = None, frame: str | None = None) -> Any:

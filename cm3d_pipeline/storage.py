@@ -138,3 +138,19 @@ def exists_dir(directory: StoragePath) -> bool:
         return bool(directory.fs.isdir(directory.path))
     except (FileNotFoundError, PermissionError):
         return False
+
+
+def existing_with_suffixes(stem: StoragePath, suffixes: tuple[str, ...]) -> list[StoragePath]:
+    """Which of `stem` + each suffix exist, in `suffixes` order; on object stores one prefix listing."""
+    candidates = [stem.with_suffix(s) for s in suffixes]
+    if not is_remote(stem):
+        return [c for c in candidates if c.exists()]
+    fs, parent = stem.fs, stem.parent.path
+    try:
+        keys = fs.find(parent, prefix=f"{stem.name}.", maxdepth=1)  # s3fs, gcsfs: a ListObjects with Prefix
+    except TypeError:  # a backend without `prefix`
+        keys = fs.glob(f"{stem.path}.*")
+    except FileNotFoundError:
+        return []
+    names = {k.rstrip("/").rsplit("/", 1)[-1] for k in keys}
+    return [c for c in candidates if c.name in names]

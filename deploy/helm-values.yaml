@@ -34,8 +34,14 @@ dagster-user-deployments:
       env:
         - name: CM3D_EXECUTOR                     # one Kubernetes Job per step (k8s_job_executor)
           value: k8s
-        - name: CM3D_HOME
+        - name: CM3D_HOME                         # training checkpoints, resources.json
           value: /data/cm3d
+        - name: CM3D_LOGS
+          value: s3://drives/logs
+        - name: CM3D_LABELS
+          value: s3://drives/labels
+        - name: CM3D_EXPORTS
+          value: s3://drives/exports
         - name: CM3D_RELABEL_MAX_SCENES
           value: "200"
       envSecrets:

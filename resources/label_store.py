@@ -41,9 +41,9 @@ class LabelStoreIOManager(dg.ConfigurableIOManager):
         return "/".join(context.asset_key.path)
 
     def handle_output(self, context: dg.OutputContext, obj: Any) -> None:
-        asset = self._asset_name(context)
+        asset, store = self._asset_name(context), self.store
         if not context.has_asset_partitions:
-            path = self.store.write(asset, obj)
+            path = store.write(asset, obj)
             context.add_output_metadata({"path": dg.MetadataValue.path(str(path))})
             return
         if not isinstance(obj, dict):
@@ -54,24 +54,24 @@ class LabelStoreIOManager(dg.ConfigurableIOManager):
             raise Cm3dError(f"asset {asset}: returned values for partitions this run does not cover: {unknown[:5]}")
         for key, value in obj.items():
             scene, frame = split_partition_key(key)
-            self.store.write(asset, value, scene=scene, frame=frame)
+            store.write(asset, value, scene=scene, frame=frame)
         skipped = len(requested) - len(obj)
         context.add_output_metadata({"partitions_written": len(obj), "partitions_skipped": skipped})
         if skipped:
             context.log.info(f"{asset}: {skipped} partitions have no value (frames their scene does not have); nothing stored for them")
 
     def load_input(self, context: dg.InputContext) -> Any:
-        asset = self._asset_name(context)
+        asset, store = self._asset_name(context), self.store
         if not context.has_asset_partitions:
-            return self.store.read(asset)
+            return store.read(asset)
         values: dict[str, Any] = {}
         missing = 0
         for key in context.asset_partition_keys:
             scene, frame = split_partition_key(key)
-            if self.store.find(asset, scene, frame) is None:
+            if store.find(asset, scene, frame) is None:
                 missing += 1
                 continue
-            values[str(key)] = self.store.read(asset, scene, frame)
+            values[str(key)] = store.read(asset, scene, frame)
         if missing:
             context.log.debug(f"{asset}: {missing} of {len(context.asset_partition_keys)} upstream partitions have nothing stored")
         return values

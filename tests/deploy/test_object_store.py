@@ -1,7 +1,8 @@
 """Sensor logs, labels and exports in an S3 bucket (moto's S3 server on 127.0.0.1, through s3fs).
 
 `cm3d label --logs s3://... --labels s3://...` on logs uploaded to the bucket (with the Dagster
-instance in Postgres, as on a deployment), `cm3d eval` and `cm3d export` on the bucket's
+instance in Postgres, as on a deployment), two scenes' frames runs at once on the code
+location's multiprocess executor over the bucket, `cm3d eval` and `cm3d export` on the bucket's
 objects, range reads of a log, ETag versions in discovery, and whole-or-nothing writes.
 """
 
@@ -13,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import dagster as dg
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -24,7 +26,9 @@ from cm3d_pipeline.storage import as_path
 from cm3d_pipeline.synth import SynthConfig, generate_scenes
 from tests.conftest import REPO_ROOT
 from tests.deploy.conftest import BUCKET
-from tests.servers import PostgresServer
+from resources.models import Detector2D, Segmenter
+from resources.settings_file import save_resource_settings
+from tests.servers import PostgresServer, default_signals
 
 pytestmark = pytest.mark.slow
 
@@ -58,11 +62,13 @@ def labeled(uploaded: Path, postgres: PostgresServer, tmp_path_factory: pytest.T
     home = tmp_path_factory.mktemp("s3home")
     (home / "dagster.yaml").write_text((REPO_ROOT / "deploy" / "dagster.yaml").read_text())
     env = {**os.environ, **postgres.env(db), "DAGSTER_HOME": str(home), "CM3D_HOME": str(home / "data")}
+    # The code location over the same bucket, with the models `cm3d label` is given below.
+    save_resource_settings(home / "data", detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"))
     done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "label", "--logs", LOGS, "--labels", LABELS,
                            "--detector", "oracle", "--segmenter", "box"], env=env, capture_output=True, text=True,
                           timeout=600, cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
-    return {"stdout": done.stdout, "stderr": done.stderr, "db": db, "env": env}
+    return {"stdout": done.stdout, "stderr": done.stderr, "db": db, "env": env, "home": home}
 
 
 def test_cm3d_label_reads_logs_from_the_bucket_and_writes_labels_there(labeled: dict, postgres: PostgresServer) -> None:
@@ -81,6 +87,40 @@ def test_cm3d_label_reads_logs_from_the_bucket_and_writes_labels_there(labeled: 
     assert exports == sorted(f"{s}{suffix}" for s in SCENES for suffix in ("_gt.json", "_pseudo_labels.mcap", "_results.json"))
     # The runs are rows in the Postgres instance.
     assert postgres.query(labeled["db"], "SELECT status, count(*) FROM runs GROUP BY status") == [("SUCCESS", 7)]
+
+
+def test_two_scene_runs_at_once_on_the_multiprocess_executor_over_the_bucket(labeled: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    store = LabelStore(LABELS)
+    before = {s: [store.read("fused_pseudo_labels", s, f) for f in ("000", "001")] for s in SCENES}
+    # One step process per run at a time: two runs on this 2-core machine already fill it.
+    env = {**labeled["env"], "CM3D_LOGS": LOGS, "CM3D_LABELS": LABELS, "CM3D_EXECUTOR": "multiprocess",
+           "CM3D_MAX_CONCURRENT_STEPS": "1"}
+    procs = []
+    for scene in SCENES:
+        tags = {"dagster/asset_partition_range_start": f"000|{scene}", "dagster/asset_partition_range_end": f"001|{scene}",
+                "cm3d/test": "concurrent"}
+        procs.append(subprocess.Popen(["dagster", "job", "execute", "-m", "cm3d_pipeline.definitions", "-j", "frames_job",
+                                       "--tags", json.dumps(tags)], env=env, cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True, preexec_fn=default_signals))
+    outputs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
+
+    for key in ("CM3D_PG_HOST", "CM3D_PG_PORT", "CM3D_PG_USER", "CM3D_PG_PASSWORD", "CM3D_PG_DB"):
+        monkeypatch.setenv(key, env[key])
+    instance = dg.DagsterInstance.from_config(str(labeled["home"]))
+    records = instance.get_run_records(dg.RunsFilter(tags={"cm3d/test": "concurrent"}))
+    assert sorted(r.dagster_run.tags["dagster/asset_partition_range_start"] for r in records) == [f"000|{s}" for s in SCENES]
+    assert all(r.dagster_run.status == dg.DagsterRunStatus.SUCCESS for r in records)
+    a, b = records
+    assert a.start_time < b.end_time and b.start_time < a.end_time, "the two scene runs did not overlap"
+    for record in records:  # every step in its own worker process
+        run_id = record.dagster_run.run_id
+        workers = instance.get_records_for_run(run_id, of_type=dg.DagsterEventType.STEP_WORKER_STARTED).records
+        steps = instance.get_records_for_run(run_id, of_type=dg.DagsterEventType.STEP_SUCCESS).records
+        assert len(workers) == len(steps) >= 9
+    # The same labels as cm3d label's in-process runs, rewritten in place in the bucket.
+    for scene in SCENES:
+        assert all(store.read("fused_pseudo_labels", scene, f).equals(t) for f, t in zip(("000", "001"), before[scene]))
 
 
 def test_cm3d_eval_and_export_work_on_the_bucket(labeled: dict) -> None:

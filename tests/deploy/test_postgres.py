@@ -1,7 +1,8 @@
 """The Dagster instance in PostgreSQL (deploy/dagster.yaml), against a real server on 127.0.0.1.
 
-`cm3d demo` with DAGSTER_HOME at the documented yaml; two scenes' frames runs at once on the
-code location's multiprocess executor; the discovery sensor's cursor across a daemon restart.
+`cm3d demo` with DAGSTER_HOME at the documented yaml, and the discovery sensor's cursor across
+a daemon restart. (Two scene runs at once on the multiprocess executor, with this instance and
+the labels in a bucket: test_object_store.py.)
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from tests.servers import PostgresServer, default_signals, stop_process_group
 pytestmark = pytest.mark.slow
 
 DB = "cm3d_demo"
-SCENES = ["synth-0000", "synth-0001"]
+SCENES = ["synth-0000"]
 
 
 def _instance_home(folder: Path, *, max_concurrent_runs: int | None = None) -> Path:
@@ -39,13 +40,13 @@ def _instance_home(folder: Path, *, max_concurrent_runs: int | None = None) -> P
 
 @pytest.fixture(scope="module")
 def demo(postgres: PostgresServer, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """`cm3d demo` (2 scenes x 2 keyframes, box masks) on a Postgres instance; its folders and env."""
+    """`cm3d demo` (1 scene x 2 keyframes, box masks) on a Postgres instance; its folders and env."""
     postgres.create_database(DB)
     root = tmp_path_factory.mktemp("pgdemo")
     home = _instance_home(root / "dagster-home")
     out = root / "demo"
     env = {**os.environ, **postgres.env(DB), "DAGSTER_HOME": str(home)}
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "demo", "--out", str(out), "--scenes", "2",
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "demo", "--out", str(out), "--scenes", "1",
                            "--keyframes", "2", "--segmenter", "box"], env=env, capture_output=True, text=True, timeout=600,
                           cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -61,49 +62,17 @@ def _pg_instance(demo: dict, monkeypatch: pytest.MonkeyPatch) -> dg.DagsterInsta
 def test_cm3d_demo_with_dagster_home_keeps_its_runs_in_postgres(demo: dict, postgres: PostgresServer,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
     assert f"runs in the instance at {demo['home']}" in demo["stdout"]
-    # One ingest, frames and rollup run per scene plus the summary run, all successful, as rows.
-    assert postgres.query(DB, "SELECT status, count(*) FROM runs GROUP BY status") == [("SUCCESS", 7)]
+    # The scene's ingest, frames and rollup runs plus the summary run, all successful, as rows.
+    assert postgres.query(DB, "SELECT status, count(*) FROM runs GROUP BY status") == [("SUCCESS", 4)]
     (materialized,) = postgres.query(DB, "SELECT count(*) FROM event_logs WHERE dagster_event_type = 'ASSET_MATERIALIZATION'")[0]
     assert materialized > 0
     instance = _pg_instance(demo, monkeypatch)
     assert instance.get_materialized_partitions(dg.AssetKey("fused_pseudo_labels")) == {f"{f}|{s}" for s in SCENES for f in ("000", "001")}
     assert instance.get_materialized_partitions(dg.AssetKey("scene_export")) == set(SCENES)
     partitions = postgres.query(DB, "SELECT partitions_def_name, count(*) FROM dynamic_partitions GROUP BY 1 ORDER BY 1")
-    assert partitions == [("frame", 2), ("scene", 2)]
+    assert partitions == [("frame", 2), ("scene", 1)]
     # Nothing went to SQLite beside the yaml.
     assert not list(demo["home"].rglob("*.db"))
-
-
-def test_two_scene_runs_at_once_on_the_multiprocess_executor(demo: dict, monkeypatch: pytest.MonkeyPatch) -> None:
-    from cm3d_pipeline.labelstore import LabelStore
-
-    store = LabelStore(demo["out"] / "labels")
-    before = {s: [store.read("fused_pseudo_labels", s, f) for f in ("000", "001")] for s in SCENES}
-    # The code location over the demo folder (its resources.json: oracle detector, box masks).
-    env = {**demo["env"], "CM3D_HOME": str(demo["out"]), "CM3D_EXECUTOR": "multiprocess"}
-    procs = []
-    for scene in SCENES:
-        tags = {"dagster/asset_partition_range_start": f"000|{scene}", "dagster/asset_partition_range_end": f"001|{scene}",
-                "cm3d/test": "concurrent"}
-        procs.append(subprocess.Popen(["dagster", "job", "execute", "-m", "cm3d_pipeline.definitions", "-j", "frames_job",
-                                       "--tags", json.dumps(tags)], env=env, cwd=REPO_ROOT, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True, preexec_fn=default_signals))
-    outputs = [p.communicate(timeout=600)[0] for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
-
-    instance = _pg_instance(demo, monkeypatch)
-    records = instance.get_run_records(dg.RunsFilter(tags={"cm3d/test": "concurrent"}))
-    assert sorted(r.dagster_run.tags["dagster/asset_partition_range_start"] for r in records) == [f"000|{s}" for s in SCENES]
-    assert all(r.dagster_run.status == dg.DagsterRunStatus.SUCCESS for r in records)
-    a, b = records
-    assert a.start_time < b.end_time and b.start_time < a.end_time, "the two scene runs did not overlap"
-    for record in records:  # every step in its own worker process
-        workers = instance.get_records_for_run(record.dagster_run.run_id, of_type=dg.DagsterEventType.STEP_WORKER_STARTED).records
-        steps = instance.get_records_for_run(record.dagster_run.run_id, of_type=dg.DagsterEventType.STEP_SUCCESS).records
-        assert len(workers) == len(steps) >= 9
-    # Same labels as the demo's in-process runs.
-    for scene in SCENES:
-        assert all(store.read("fused_pseudo_labels", scene, f).equals(t) for f, t in zip(("000", "001"), before[scene]))
 
 
 def _wait_for(predicate, what: str, timeout: float = 180.0, proc: subprocess.Popen | None = None):
@@ -142,7 +111,7 @@ def test_the_discovery_sensor_reads_its_cursor_back_after_a_daemon_restart(
 
     first = daemon()
     try:
-        keys = _wait_for(lambda: (lambda k: k if len(k) >= 2 else None)(sensor_runs()), "the first discovery tick", proc=first)
+        keys = _wait_for(lambda: (lambda k: k if len(k) >= len(SCENES) else None)(sensor_runs()), "the first discovery tick", proc=first)
     finally:
         stop_process_group(first)
     assert [k.split("@")[0] for k in keys] == SCENES
@@ -150,14 +119,14 @@ def test_the_discovery_sensor_reads_its_cursor_back_after_a_daemon_restart(
     shutil.copy(demo["out"] / "logs" / "synth-0000.mcap", logs / "extra-0002.mcap")
     second = daemon()
     try:
-        keys = _wait_for(lambda: (lambda k: k if len(k) >= 3 else None)(sensor_runs()), "a tick after the restart", proc=second)
-        time.sleep(3)  # a few more ticks: none may request the first two scenes again
+        keys = _wait_for(lambda: (lambda k: k if len(k) > len(SCENES) else None)(sensor_runs()), "a tick after the restart", proc=second)
+        time.sleep(3)  # a few more ticks: none may request the known scene again
         keys = sensor_runs()
     finally:
         stop_process_group(second)
     assert [k.split("@")[0] for k in keys] == ["extra-0002", *SCENES]
     assert all(r.status == dg.DagsterRunStatus.QUEUED for r in instance.get_runs(dg.RunsFilter(tags={"dagster/sensor_name": "scene_log_sensor"})))
-    # The cursor stored in Postgres names all three logs.
+    # The cursor stored in Postgres names both logs.
     rows = postgres.query(DB, "SELECT tick_body FROM job_ticks ORDER BY id DESC")
     cursors = [json.loads(body).get("cursor") for (body,) in rows]
     latest = next(json.loads(c) for c in cursors if c and "extra-0002" in c)

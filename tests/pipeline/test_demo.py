@@ -10,7 +10,8 @@ from cm3d_pipeline.cli import main
 from cm3d_pipeline.labelstore import LabelStore
 
 
-def test_demo_end_to_end_twice(tmp_path: Path, capsys) -> None:
+def test_demo_end_to_end_twice(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.delenv("DAGSTER_HOME", raising=False)  # without it, the demo keeps its instance in <out>/dagster
     out = tmp_path / "demo"
     for _ in range(2):
         assert main(["demo", "--out", str(out), "--scenes", "2", "--keyframes", "2"]) == 0
