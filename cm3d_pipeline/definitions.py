@@ -83,8 +83,10 @@ MAX_STEPS_ENV = "CM3D_MAX_CONCURRENT_STEPS"
 def build_executor(kind: str | None = None) -> dg.ExecutorDefinition:
     """The executor of runs launched from the code location: `kind`, else $CM3D_EXECUTOR, else multiprocess.
 
-    multiprocess: one process per step, forked from a server that imported the code location once
-      (forkserver preload: no per-step import of torch and Dagster), at most
+    multiprocess: Dagster's multi-or-in-process executor (run config may still choose
+      `in_process: {}` or any multiprocess setting), whose multiprocess steps default to processes
+      forked from a server that imported the code location once (forkserver preload: no per-step
+      import of torch and Dagster; half the wall time of spawn on the labeling DAG) and to at most
       $CM3D_MAX_CONCURRENT_STEPS steps at a time (default: the CPU count).
     in_process: every step in the run's process.
     k8s: dagster-k8s's k8s_job_executor (cm3d[k8s]), one Kubernetes Job per step; namespace,
@@ -93,13 +95,21 @@ def build_executor(kind: str | None = None) -> dg.ExecutorDefinition:
     """
     kind = (kind or os.environ.get(EXECUTOR_ENV) or "multiprocess").strip().lower()
     if kind == "multiprocess":
-        config: dict = {"start_method": {"forkserver": {"preload_modules": ["cm3d_pipeline.definitions"]}}}
         steps = os.environ.get(MAX_STEPS_ENV, "").strip()
-        if steps:
-            if not steps.isdigit():
-                raise ValueError(f"${MAX_STEPS_ENV}={steps!r} is not a whole number of steps")
-            config["max_concurrent"] = int(steps)
-        return dg.multiprocess_executor.configured(config, name="cm3d_multiprocess")
+        if steps and not steps.isdigit():
+            raise ValueError(f"${MAX_STEPS_ENV}={steps!r} is not a whole number of steps")
+
+        def with_defaults(config: dict) -> dict:
+            if "multiprocess" not in config:
+                return config
+            multiprocess = dict(config["multiprocess"])
+            multiprocess.setdefault("start_method", {"forkserver": {"preload_modules": ["cm3d_pipeline.definitions"]}})
+            if steps and multiprocess.get("max_concurrent") is None:
+                multiprocess["max_concurrent"] = int(steps)
+            return {"multiprocess": multiprocess}
+
+        return dg.multi_or_in_process_executor.configured(
+            with_defaults, name="cm3d_multiprocess", config_schema=dg.multi_or_in_process_executor.config_schema.as_field())
     if kind == "in_process":
         return dg.in_process_executor
     if kind == "k8s":

@@ -94,3 +94,18 @@ def test_an_unknown_executor_is_refused_naming_the_choices(monkeypatch: pytest.M
     with pytest.raises(ValueError, match="choose multiprocess, in_process or k8s"):
         d.build_executor()
     assert d.build_executor("multiprocess").name == "cm3d_multiprocess"
+
+
+def test_the_default_executor_forks_steps_from_a_preloaded_server_and_honours_run_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    from cm3d_pipeline import definitions as d
+
+    monkeypatch.delenv("CM3D_EXECUTOR", raising=False)
+    monkeypatch.setenv("CM3D_MAX_CONCURRENT_STEPS", "3")
+    job = d.build_definitions().resolve_job_def("frames_job")
+    default = dg.validate_run_config(job, {})["execution"]["cm3d_multiprocess"]["multiprocess"]
+    assert default["start_method"] == {"forkserver": {"preload_modules": ["cm3d_pipeline.definitions"]}}
+    assert default["max_concurrent"] == 3
+    chosen = dg.validate_run_config(job, {"execution": {"config": {"in_process": {}}}})["execution"]["cm3d_multiprocess"]
+    assert list(chosen) == ["in_process"]  # docs/pipeline.md: one process per run
+    spawn = dg.validate_run_config(job, {"execution": {"config": {"multiprocess": {"start_method": {"spawn": {}}, "max_concurrent": 1}}}})
+    assert spawn["execution"]["cm3d_multiprocess"]["multiprocess"]["start_method"] == {"spawn": {}}
