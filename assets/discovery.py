@@ -2,7 +2,8 @@
 
 scene_log_sensor: new or changed `<scene>.mcap` -> add scene (and frame) partitions, run
 ingest_job for that scene. The cursor (scene -> file version) is stored by Dagster, so it
-survives restarts; a changed file is re-ingested.
+survives restarts; a changed file is re-ingested. A badly named or unreadable log is reported
+once (per version) in the tick log and skipped; the others are registered.
 scene_frames_sensor: a scene_manifest materialization -> one frames_job run over all frames of
 that scene (a single-run partition range).
 scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its scene.
@@ -15,12 +16,13 @@ from dagster._core.definitions.unresolved_asset_job_definition import Unresolved
 
 from assets.partitions import FRAME_KEYS, SCENES, missing_frame_keys, scene_frame_range_tags
 from cm3d_pipeline.errors import Cm3dError
-from cm3d_pipeline.scenes import changed_logs, frame_key
+from cm3d_pipeline.scenes import SCENE_NAME_RULE, changed_logs, frame_key
 from cm3d_pipeline.sensors.reader import SceneLog
 from resources.label_store import split_partition_key
 from resources.sensor_logs import SensorLogStore
 
 RANGE_START_TAG = "dagster/asset_partition_range_start"
+SKIPPED_KEY = "~skipped"  # cursor entry of badly named files already reported ("~" cannot start a scene name)
 
 def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
     """The discovery sensor, launching `ingest_job` per new or changed scene."""
@@ -28,10 +30,16 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
     @dg.sensor(job=ingest_job, minimum_interval_seconds=minimum_interval_seconds, default_status=dg.DefaultSensorStatus.RUNNING)
     def scene_log_sensor(context: dg.SensorEvaluationContext, sensor_logs: SensorLogStore) -> dg.SensorResult:
         seen: dict[str, str] = json.loads(context.cursor) if context.cursor else {}
+        reported: dict[str, str] = seen.pop(SKIPPED_KEY, {})
+        skipped: list = []
         try:
-            found = sensor_logs.discover()
+            found = sensor_logs.discover(skipped)
         except Cm3dError as exc:
             return dg.SensorResult(skip_reason=str(exc), cursor=context.cursor)
+        for log_file in skipped:  # each badly named file once (again only if it changes); the others go on
+            if reported.get(log_file.path.name) != log_file.version:
+                context.log.error(f"not registering {log_file.path}: {SCENE_NAME_RULE}; rename the file")
+        reported = {f.path.name: f.version for f in skipped}
         new_scenes, frame_counts, run_requests = [], {}, []
         known = set(context.instance.get_dynamic_partitions(SCENES.name))
         for log_file in changed_logs(found, seen):
@@ -52,7 +60,8 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
             requests.append(SCENES.build_add_request(new_scenes))
         if frames:
             requests.append(FRAME_KEYS.build_add_request(frames))
-        return dg.SensorResult(run_requests=run_requests, dynamic_partitions_requests=requests, cursor=json.dumps(seen, sort_keys=True),
+        cursor = {**seen, **({SKIPPED_KEY: reported} if reported else {})}
+        return dg.SensorResult(run_requests=run_requests, dynamic_partitions_requests=requests, cursor=json.dumps(cursor, sort_keys=True),
                                skip_reason=None if run_requests else f"no new or changed logs in {sensor_logs.directory}")
 
     return scene_log_sensor

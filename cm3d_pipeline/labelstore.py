@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.paths import SCENE_NAME_RULE, valid_scene_name
 from cm3d_pipeline.storage import StoragePath, as_path, existing_with_suffixes, list_dir, open_for_reading
 
 SCENE_LEVEL = "scene"
@@ -50,6 +51,10 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+def _short(text: str) -> str:
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 class LabelStore:
     """Files of stage outputs under one root: a local directory or an object-store prefix."""
 
@@ -57,6 +62,13 @@ class LabelStore:
         self.root: StoragePath = as_path(root)
 
     def _stem(self, asset: str, scene: str | None, frame: str | None) -> StoragePath:
+        """`<root>/<asset>/<scene>/<frame>` without extension; every part checked first, so that no
+        partition key or scene name ('..', '/', '|', over-long) builds a path outside the store."""
+        if not all(valid_scene_name(part) for part in asset.split("/")):
+            raise LabelStoreError(f"asset {_short(asset)!r}: not a valid asset name for the label store ({SCENE_NAME_RULE})")
+        for kind, part in (("scene", scene), ("frame", frame)):
+            if part is not None and not valid_scene_name(part):
+                raise LabelStoreError(f"asset {asset}: {kind} {_short(part)!r} cannot name a label-store file ({SCENE_NAME_RULE})")
         if scene is None:
             return self.root / asset / UNPARTITIONED
         return self.root / asset / scene / (frame if frame is not None else SCENE_LEVEL)

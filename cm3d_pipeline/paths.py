@@ -8,6 +8,7 @@ and $CM3D_EXPORTS.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 from cm3d_pipeline.storage import StoragePath, as_path
@@ -15,6 +16,17 @@ from cm3d_pipeline.storage import StoragePath, as_path
 HOME_ENV = "CM3D_HOME"
 # Where a deployment keeps logs, labels and exports when not under $CM3D_HOME (e.g. s3:// URLs).
 LOGS_ENV, LABELS_ENV, EXPORTS_ENV = "CM3D_LOGS", "CM3D_LABELS", "CM3D_EXPORTS"
+
+# Scene names (log file stems), partition keys and asset names become folder and file names in
+# the label store: they are checked against this rule before any path is built from them.
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+MAX_NAME = 128
+SCENE_NAME_RULE = f"a scene name is 1-{MAX_NAME} letters, digits, '_', '-' or '.', starting with a letter or digit"
+
+
+def valid_scene_name(name: str) -> bool:
+    """Whether `name` may be a scene (or partition key part): file stem, partition key and folder at once."""
+    return isinstance(name, str) and len(name) <= MAX_NAME and bool(_NAME.match(name))
 
 
 def data_root(explicit: str | Path | None = None) -> Path:

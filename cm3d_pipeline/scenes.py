@@ -6,18 +6,20 @@ indices written zero-padded (`"007"`), so Dagster's multi-partition key is `"007
 
 from __future__ import annotations
 
-import re
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 from cm3d_pipeline.errors import Cm3dError, PartitionError
+from cm3d_pipeline.paths import SCENE_NAME_RULE, valid_scene_name
 from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.sensors import topics
 from cm3d_pipeline.storage import StoragePath, as_path, exists_dir, list_dir
 
+logger = logging.getLogger(__name__)
+
 FRAME_KEY_WIDTH = 3
 MAX_FRAMES = 10**FRAME_KEY_WIDTH
-_SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
 def frame_key(index: int) -> str:
@@ -44,12 +46,15 @@ class LogFile:
     version: str  # size and mtime (local files) or size and ETag (objects): changes when the file does
 
 
-def discover_logs(directory: str | Path) -> dict[str, LogFile]:
+def discover_logs(directory: str | Path, skipped: list[LogFile] | None = None) -> dict[str, LogFile]:
     """All `<scene>.mcap` logs in `directory`, a folder or an fsspec URL prefix (not recursive;
     hidden and partial files ignored), listed in one call.
 
+    A file whose name is not a valid scene name is left out, never the others: it is appended
+    to `skipped` when given (the discovery sensor reports it once), else logged as a warning.
+
     Raises:
-        Cm3dError: the directory does not exist, or a file name is not a valid scene name.
+        Cm3dError: the directory does not exist.
     """
     directory = as_path(directory)
     if not exists_dir(directory):
@@ -59,10 +64,16 @@ def discover_logs(directory: str | Path) -> dict[str, LogFile]:
         path = entry.path
         if entry.is_dir or path.suffix != ".mcap" or path.name.startswith("."):
             continue
-        if not _SCENE_NAME.match(path.stem):
-            raise Cm3dError(f"{path}: the file name must be a scene name of letters, digits, '_', '-', '.'")
-        found[path.stem] = LogFile(path.stem, path, entry.size, entry.version)
+        log = LogFile(path.stem, path, entry.size, entry.version)
+        if not valid_scene_name(path.stem):
+            if skipped is None:
+                logger.warning("%s: skipped: %s", path, SCENE_NAME_RULE)
+            else:
+                skipped.append(log)
+            continue
+        found[path.stem] = log
     return found
+
 
 
 def select_scenes(directory: str | Path, names: str | None) -> tuple[dict[str, LogFile], list[str]]:

@@ -74,7 +74,10 @@ def is_remote(path: object) -> bool:
 
 
 def write_whole(path: StoragePath, write: Callable[[Path], Any]) -> StoragePath:
-    """Upload what `write(local_tmp)` produces to the remote `path` in one request; nothing is left on failure."""
+    """Upload what `write(local_tmp)` produces to the remote `path` whole; nothing is left on failure.
+
+    One PUT, or for big files a multipart upload, which object stores also show only once complete.
+    """
     with tempfile.TemporaryDirectory(prefix="cm3d-upload-") as tmpdir:
         tmp = Path(tmpdir) / path.name
         write(tmp)

@@ -19,9 +19,9 @@ class SensorLogStore(dg.ConfigurableResource):
     def directory(self) -> StoragePath:
         return paths.log_dir(self.log_dir or None)
 
-    def discover(self) -> dict[str, LogFile]:
-        """All logs in the directory, by scene name."""
-        return discover_logs(self.directory)
+    def discover(self, skipped: list[LogFile] | None = None) -> dict[str, LogFile]:
+        """All logs in the directory, by scene name; files with invalid names go to `skipped` (scenes.discover_logs)."""
+        return discover_logs(self.directory, skipped)
 
     def path(self, scene: str) -> StoragePath:
         """The log file of a scene (raises PartitionError when there is none)."""

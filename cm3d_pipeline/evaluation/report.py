@@ -20,11 +20,27 @@ def format_report(report: EvaluationReport) -> str:
         shown = ", ".join(report.missing_samples[:5]) + (", ..." if len(report.missing_samples) > 5 else "")
         lines.append(f"NOTE: {len(report.missing_samples)} ground-truth samples had no predictions and were "
                      f"left out (--allow-missing-samples): {shown}")
+    if report.gt_counts.after_bike_racks == 0:
+        lines.append(_no_ground_truth_note(report))
     if isinstance(report.metrics, WaymoMetrics):
         lines += _waymo_lines(report.metrics)
     else:
         lines += _detection_lines(report.metrics)
     return "\n".join(lines) + "\n"
+
+
+def _no_ground_truth_note(report: EvaluationReport) -> str:
+    """Why no ground-truth box was left to evaluate (every AP is then 0 by definition)."""
+    c = report.gt_counts
+    if c.total == 0:
+        why = "the ground-truth file holds no boxes of the evaluated classes"
+    else:
+        reasons = [f"{n} beyond the class ranges" + (f" or --max-range {report.max_range:g} m" if report.max_range else "")
+                   for n in [c.total - c.after_range] if n]
+        reasons += [f"{n} with no LiDAR or radar point" for n in [c.after_range - c.after_points] if n]
+        reasons += [f"{n} bicycles/motorcycles in bike racks" for n in [c.after_points - c.after_bike_racks] if n]
+        why = f"of its {c.total} boxes, " + ", ".join(reasons) + " (the protocol's filters)"
+    return f"NOTE: no ground-truth box is evaluable: {why}; every AP below is 0 by definition"
 
 
 def _fmt(value: float) -> str:

@@ -39,6 +39,7 @@ class SweepSource:
     timestamp_ns: int
     path: Path
     T_global_from_ego: NDArray
+    num_features: int = 5  # float32 values per point in the file, as the source declares them
 
 
 @dataclass(frozen=True)
@@ -277,7 +278,7 @@ def write_scene(plan: ScenePlan, out_dir: Path, read_points: PointReader, *, ove
             writer.add_keyframe(kf.token, kf.lidar_timestamp_ns, kf.camera_timestamps_ns)
     result = ImportResult(path=path, scene=plan.name, keyframes=len(plan.keyframes), sweeps=len(plan.sweeps),
                           images=len(plan.images), boxes=n_boxes, lanes=len(plan.lanes), dropped=dict(plan.dropped))
-    logger.info("%s", result.summary())
+    logger.debug("%s", result.summary())  # `cm3d import` prints it; once is enough
     if plan.dropped:
         logger.info("%s: dropped boxes per category: %s", plan.name, dict(sorted(plan.dropped.items())))
     return result

@@ -74,20 +74,52 @@ def import_nusc_sample(src: str | Path, out_dir: str | Path, *, scene_name: str 
     results = []
     for name, samples in groups.items():
         plan = plan_scene(name, samples, pkl_path, label_names)
-        results.append(write_scene(plan, out_dir, read_pcd_bin, overwrite=overwrite))
+        declared = {sweep.path: sweep.num_features for sweep in plan.sweeps}
+        results.append(write_scene(plan, out_dir, lambda path: read_pcd_bin(path, declared[path]), overwrite=overwrite))
     return results
 
 
-def read_pcd_bin(path: Path) -> tuple[NDArray, NDArray]:
-    """A nuScenes LIDAR_TOP .pcd.bin: float32 x5 (x, y, z, intensity, ring) -> points (N, 4), ring (N,)."""
+MAX_POINT_RANGE_M = 1000.0  # no automotive LiDAR returns beyond this: larger values mean a mis-read layout
+
+
+def read_pcd_bin(path: Path, num_features: int = 5) -> tuple[NDArray, NDArray | None]:
+    """A LIDAR_TOP .pcd.bin of `num_features` float32 per point (x, y, z, intensity[, ring, ...], as the
+    pickle's `num_pts_feats` declares; nuScenes: 5) -> points (N, 4), ring (N,) or None when 4 features.
+
+    Raises:
+        DatasetError: unreadable; the size is not a whole number of such points; or the points read
+            back are implausible (non-finite, farther than MAX_POINT_RANGE_M, negative intensity),
+            which is what reading a file with another layout than the declared one gives.
+    """
     try:
         raw = np.fromfile(path, dtype=np.float32)
     except OSError as exc:
         raise DatasetError(path, f"cannot read ({exc.strerror})") from exc
-    if raw.size % 5:
-        raise DatasetError(path, f"{raw.size * 4} bytes is not a whole number of 5-float32 points")
-    raw = raw.reshape(-1, 5)
-    return np.ascontiguousarray(raw[:, :4]), np.ascontiguousarray(raw[:, 4])
+    declared = f"the pickle declares num_pts_feats {num_features}"
+    if raw.size % num_features:
+        raise DatasetError(path, f"{raw.size * 4} bytes is not a whole number of {num_features}-float32 points ({declared})")
+    raw = raw.reshape(-1, num_features)
+    points = np.ascontiguousarray(raw[:, :4])
+    bad = ~np.isfinite(points).all(axis=1)
+    bad |= np.linalg.norm(np.nan_to_num(points[:, :3]), axis=1) > MAX_POINT_RANGE_M
+    bad |= np.nan_to_num(points[:, 3]) < 0
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DatasetError(path, f"{int(bad.sum())} of {len(points)} points are implausible (first: point {i} = "
+                                 f"{np.round(points[i], 2).tolist()}: non-finite, beyond {MAX_POINT_RANGE_M:g} m or negative "
+                                 f"intensity); is the file really {num_features} float32 per point ({declared})?")
+    ring = np.ascontiguousarray(raw[:, 4]) if num_features >= 5 else None
+    return points, ring
+
+
+def _num_features(block: dict, default: int | None, where: Path) -> int:
+    """`num_pts_feats` of a `lidar_points` block: an int >= 4 (x, y, z, intensity first); `default` when absent."""
+    value = block.get("num_pts_feats", default)
+    if value is None:
+        return 5  # the nuScenes layout, as mmdet3d writes it
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 4:
+        raise DatasetError(where, f"lidar_points.num_pts_feats is {value!r}; expected an integer >= 4 (x, y, z, intensity, ...)")
+    return int(value)
 
 
 # -- reading the pickle ---------------------------------------------------------------------------
@@ -161,11 +193,13 @@ def plan_scene(name: str, samples: list[dict], pkl_path: Path, label_names: dict
         t_lidar = seconds_to_ns(_field(sample, "timestamp", where=pkl_path))
         T_global_from_ego = as_rigid(_field(sample, "ego2global", where=pkl_path))
         lidar_path = _resolve(root, _field(sample, "lidar_points", "lidar_path", where=pkl_path), "LIDAR_TOP", pkl_path)
-        _add_sweep(plan, sweep_times, SweepSource(t_lidar, lidar_path, T_global_from_ego))
+        dims = _num_features(sample["lidar_points"], None, pkl_path)
+        _add_sweep(plan, sweep_times, SweepSource(t_lidar, lidar_path, T_global_from_ego, dims))
         for sweep in sample.get("lidar_sweeps", []) or []:
             path = _resolve(root, _field(sweep, "lidar_points", "lidar_path", where=pkl_path), "LIDAR_TOP", pkl_path)
             T_sweep = as_rigid(_field(sweep, "ego2global", where=pkl_path))
-            _add_sweep(plan, sweep_times, SweepSource(seconds_to_ns(_field(sweep, "timestamp", where=pkl_path)), path, T_sweep))
+            _add_sweep(plan, sweep_times, SweepSource(seconds_to_ns(_field(sweep, "timestamp", where=pkl_path)), path, T_sweep,
+                                                      _num_features(sweep["lidar_points"], dims, pkl_path)))
         T_global_from_lidar = T_global_from_ego @ T_ego_from_lidar
         camera_times: dict[str, int | None] = {cam: None for cam in cameras}
         for cam, image in sample.get("images", {}).items():

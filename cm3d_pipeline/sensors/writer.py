@@ -26,6 +26,10 @@ from cm3d_pipeline.sensors import topics
 from cm3d_pipeline.sensors.records import CameraInfo, Lane
 
 _F32 = fm.PackedElementFieldNumericType.Float32
+# Two sensors stamped at the same time must give the same ego pose within these (millimetres,
+# micro-radians): real calibrations are rigid to float precision (~1e-7), never exactly.
+POSE_TOLERANCE_M = 1e-3
+POSE_TOLERANCE_RAD = 1e-5
 
 
 def _stamp(timestamp_ns: int) -> fm.Timestamp:
@@ -103,6 +107,7 @@ class SceneLogWriter:
         self._channels: dict[str, object] = {}
         self._static_written = False
         self._poses: dict[int, NDArray] = {}
+        self._pose_sensors: dict[int, str] = {}  # which sensor's pose was logged at each time
         self._start_ns: int | None = None
         self._sweep_times: list[int] = []
         self._camera_times: dict[str, set[int]] = {name: set() for name in self.cameras}
@@ -146,15 +151,25 @@ class SceneLogWriter:
         )
         self._log(topics.camera_info_topic(camera), fc.CameraCalibrationChannel, info, timestamp_ns)
 
-    def _write_pose(self, timestamp_ns: int, T_global_from_ego: NDArray) -> None:
+    def _write_pose(self, timestamp_ns: int, T_global_from_ego: NDArray, sensor: str) -> None:
+        """Log the ego pose at a sensor's timestamp once; another sensor at the same time must agree
+        within POSE_TOLERANCE_M / POSE_TOLERANCE_RAD (what real calibration files meet: their
+        ego->sensor chains are rigid to float precision, not exactly)."""
         T = np.asarray(T_global_from_ego, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise Cm3dError(f"scene {self.scene_name}: ego pose at {timestamp_ns} ns is not a finite 4x4")
+            raise Cm3dError(f"scene {self.scene_name}: ego pose at {timestamp_ns} ns ({sensor}) is not a finite 4x4")
         if timestamp_ns in self._poses:
-            if not np.allclose(self._poses[timestamp_ns], T, atol=1e-9):
-                raise Cm3dError(f"scene {self.scene_name}: two different ego poses given for {timestamp_ns} ns")
+            first, by = self._poses[timestamp_ns], self._pose_sensors[timestamp_ns]
+            shift = float(np.linalg.norm(first[:3, 3] - T[:3, 3]))
+            cos = (np.trace(first[:3, :3].T @ T[:3, :3]) - 1.0) / 2.0
+            turn = float(np.arccos(np.clip(cos, -1.0, 1.0)))
+            if shift > POSE_TOLERANCE_M or turn > POSE_TOLERANCE_RAD:
+                raise Cm3dError(f"scene {self.scene_name}: the ego poses of {by} and {sensor} at {timestamp_ns} ns differ by "
+                                f"{shift * 1000:.3f} mm and {turn * 1e6:.1f} micro-rad (tolerance {POSE_TOLERANCE_M * 1000:g} mm, "
+                                f"{POSE_TOLERANCE_RAD * 1e6:g} micro-rad): check the calibration or timestamps")
             return
         self._poses[timestamp_ns] = T
+        self._pose_sensors[timestamp_ns] = sensor
         self._log(topics.TF, fc.FrameTransformChannel,
                   _transform_msg(timestamp_ns, topics.MAP_FRAME, topics.EGO_FRAME, T), timestamp_ns)
 
@@ -210,7 +225,7 @@ class SceneLogWriter:
             pts = np.concatenate([pts, np.asarray(ring, dtype=np.float32).reshape(-1, 1)], axis=1)
             names.append("ring")
         fields = [fm.PackedElementField(name=n, offset=4 * i, type=_F32) for i, n in enumerate(names)]
-        self._write_pose(timestamp_ns, T_global_from_ego)
+        self._write_pose(timestamp_ns, T_global_from_ego, topics.LIDAR_NAME)
         msg = fm.PointCloud(
             timestamp=_stamp(timestamp_ns),
             frame_id=topics.LIDAR_NAME,
@@ -244,7 +259,7 @@ class SceneLogWriter:
             raise Cm3dError(f"scene {self.scene_name}: camera {camera} was not declared")
         timestamp_ns = int(timestamp_ns)
         self._ensure_static(timestamp_ns)
-        self._write_pose(timestamp_ns, T_global_from_ego)
+        self._write_pose(timestamp_ns, T_global_from_ego, camera)
         if image is not None:
             self._write_calibration(camera, timestamp_ns)
             if image_format not in ("jpeg", "png"):

@@ -139,3 +139,31 @@ def test_through_the_cm3d_entry_point(files, capsys):
     assert "NDS" in capsys.readouterr().out
     assert cli.main(["eval", "--gt", str(gt), "--pred", str(gt.parent / "nope.json")]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+def test_no_evaluable_ground_truth_is_said_with_the_reason(files, tmp_path):
+    gt, pred, _ = files
+    doc = json.loads(gt.read_text())
+    for boxes in doc["results"].values():
+        for box in boxes:  # every box 200 m east of its ego: beyond every class range (<= 50 m)
+            box["translation"][0] = box["ego_translation"][0] + 200.0
+    far = tmp_path / "far_gt.json"
+    far.write_text(json.dumps(doc))
+    text = _run("--gt", str(far), "--pred", str(pred))
+    total = sum(len(b) for b in doc["results"].values())
+    assert f"NOTE: no ground-truth box is evaluable: of its {total} boxes, {total} beyond the class ranges" in text
+    assert "every AP below is 0 by definition" in text and "mAP:  0.0000" in text
+    assert "NOTE" not in _run("--gt", str(gt), "--pred", str(pred))
+
+
+def test_a_closed_pipe_ends_the_command_quietly(files):
+    import subprocess
+    import sys
+
+    gt, pred, _ = files
+    proc = subprocess.Popen([sys.executable, "-m", "cm3d_pipeline.cli", "eval", "--gt", str(gt), "--pred", str(pred)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the first line (as `| head -0`)
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1
+    assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err, err

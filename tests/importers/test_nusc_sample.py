@@ -168,3 +168,85 @@ def test_lidar_sweeps_of_the_pickle_are_kept_with_their_own_poses(nusc_sample_di
         now, before = log.sweeps(0, 2, "past")
     assert now.timestamp_ns - before.timestamp_ns == 50_000_000
     np.testing.assert_allclose(now.T_global_from_ego[0, 3] - before.T_global_from_ego[0, 3], 0.5, atol=1e-6)
+
+
+def _with_point_layout(nusc_sample_dir: Path, dst: Path, *, file_features: int, declared: int | None) -> tuple[Path, np.ndarray]:
+    """A copy of the sample whose LiDAR file holds `file_features` float32 per point (a multiple of 5
+    points, so that its size alone cannot tell 4 from 5) and whose pickle declares `declared`."""
+    src = _copy_without(nusc_sample_dir, dst, "LIDAR_TOP")
+    (src / PKL).unlink()
+    with open(nusc_sample_dir / PKL, "rb") as f:
+        info = pickle.load(f)
+    sample = info["data_list"][0]
+    name = Path(sample["lidar_points"]["lidar_path"]).name
+    original = np.fromfile(nusc_sample_dir / name, dtype=np.float32).reshape(-1, 5)
+    points = original[: len(original) // 5 * 5]
+    points[:, :file_features].astype(np.float32).tofile(src / name)
+    if declared is None:
+        sample["lidar_points"].pop("num_pts_feats")
+    else:
+        sample["lidar_points"]["num_pts_feats"] = declared
+    with open(src / PKL, "wb") as f:
+        pickle.dump(info, f)
+    return src, points
+
+
+def test_a_declared_4_feature_point_file_is_read_as_4_features(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    src, points = _with_point_layout(nusc_sample_dir, tmp_path / "src", file_features=4, declared=4)
+    (result,) = import_nusc_sample(src, tmp_path / "out", scene_name="scene-0061")
+    with SceneLog(result.path) as log:
+        sweep = log.keyframe(0).sweep
+    np.testing.assert_array_equal(sweep.points, points[:, :4])
+    assert sweep.ring is None
+
+
+def test_a_4_feature_file_declared_as_5_features_is_refused_not_misread(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    for declared in (5, None):  # stated, or absent (the nuScenes default, 5)
+        src, _ = _with_point_layout(nusc_sample_dir, tmp_path / f"src{declared}", file_features=4, declared=declared)
+        with pytest.raises(DatasetError, match=r"points are implausible .* num_pts_feats 5"):
+            import_nusc_sample(src, out, scene_name="scene-0061")
+    assert not out.exists() or list(out.iterdir()) == []
+    bad, _ = _with_point_layout(nusc_sample_dir, tmp_path / "bad", file_features=4, declared=3)
+    with pytest.raises(DatasetError, match=r"num_pts_feats is 3; expected an integer >= 4"):
+        import_nusc_sample(bad, out)
+
+
+def _with_camera_at_lidar_time(nusc_sample_dir: Path, dst: Path, lidar2cam_shift_m: float) -> Path:
+    """A copy whose CAM_FRONT image is stamped at the LiDAR time, with the lidar2cam of a camera
+    triggered with the LiDAR (inv(cam2ego) @ lidar2ego) rounded to float32 as calibration files
+    store it (rigid to ~1e-7, not exactly), then moved by `lidar2cam_shift_m` along x."""
+    src = _copy_without(nusc_sample_dir, dst, ".pkl")
+    with open(nusc_sample_dir / PKL, "rb") as f:
+        info = pickle.load(f)
+    sample = info["data_list"][0]
+    cam = sample["images"]["CAM_FRONT"]
+    cam["timestamp"] = sample["timestamp"]
+    lidar2ego = np.array(sample["lidar_points"]["lidar2ego"], dtype=np.float64)
+    lidar2cam = (np.linalg.inv(np.array(cam["cam2ego"], dtype=np.float64)) @ lidar2ego).astype(np.float32).astype(np.float64)
+    lidar2cam[0, 3] += lidar2cam_shift_m
+    cam["lidar2cam"] = lidar2cam.tolist()
+    with open(src / PKL, "wb") as f:
+        pickle.dump(info, f)
+    return src
+
+
+def test_a_calibration_rigid_to_float_precision_imports_and_a_wrong_one_names_both_sensors(nusc_sample_dir: Path,
+                                                                                           tmp_path: Path) -> None:
+    near = _with_camera_at_lidar_time(nusc_sample_dir, tmp_path / "near", 0.0)
+    (result,) = import_nusc_sample(near, tmp_path / "out", scene_name="scene-0061")
+    assert result.images == 6
+    wrong = _with_camera_at_lidar_time(nusc_sample_dir, tmp_path / "wrong", 0.02)
+    with pytest.raises(Cm3dError, match=r"ego poses of LIDAR_TOP and CAM_FRONT at \d+ ns differ by 20\.\d+ mm .*tolerance 1 mm"):
+        import_nusc_sample(wrong, tmp_path / "out2", scene_name="scene-0061")
+
+
+def test_cm3d_import_prints_its_summary_once(nusc_sample_dir: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "import", "nusc-sample", str(nusc_sample_dir),
+                           "--out", str(tmp_path / "out"), "--scene-name", "scene-0061"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    everything = done.stdout + done.stderr
+    assert everything.count("scene-0061.mcap") == 1 and "scene-0061.mcap" in done.stdout

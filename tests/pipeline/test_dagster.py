@@ -111,6 +111,25 @@ def test_discovery_sensor_skips_a_corrupt_log_but_registers_the_rest(logs: Path,
     assert "broken" not in instance.get_dynamic_partitions(SCENES.name)
 
 
+def test_a_badly_named_log_is_reported_once_and_the_others_are_registered(logs: Path, instance: dg.DagsterInstance,
+                                                                          capsys: pytest.CaptureFixture) -> None:
+    import shutil
+
+    shutil.copy(logs / "tiny-a.mcap", logs / "drive 01.mcap")
+    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    capsys.readouterr()
+    first = _tick(sensor, instance, None, logs)
+    assert sorted(r.partition_key for r in first.run_requests) == ["tiny-a", "tiny-b"]
+    assert instance.get_dynamic_partitions(SCENES.name) == ["tiny-a", "tiny-b"]
+    reports = [line for line in capsys.readouterr().err.splitlines() if "drive 01.mcap" in line]
+    assert len(reports) == 1 and "ERROR" in reports[0] and "a scene name is" in reports[0] and "rename the file" in reports[0]
+    again = _tick(sensor, instance, first.cursor, logs)  # the next tick: nothing new, nothing reported again
+    assert not again.run_requests and "drive 01" not in capsys.readouterr().err
+    (logs / "drive 01.mcap").rename(logs / "drive-01.mcap")  # renamed: registered, and no longer reported
+    third = _tick(sensor, instance, again.cursor, logs)
+    assert [r.partition_key for r in third.run_requests] == ["drive-01"] and "~skipped" not in json.loads(third.cursor)
+
+
 def test_frames_sensor_requests_the_whole_scene(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
     register_scene_partitions(instance, {"tiny-a": 3, "tiny-b": 2})
     resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))

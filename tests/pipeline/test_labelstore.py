@@ -49,3 +49,25 @@ def test_missing_and_unsupported_values_name_the_asset(tmp_path: Path) -> None:
         store.read("boxes", "s", "003")
     with pytest.raises(LabelStoreError, match="asset x: cannot store a set"):
         store.write("x", {1, 2}, scene="s")
+
+
+@pytest.mark.parametrize("scene", ["..", "../elsewhere", "a/b", "a|b", "/abs", "x" * 200, ""])
+def test_scene_and_frame_names_never_build_a_path_outside_the_store(tmp_path: Path, scene: str) -> None:
+    store = LabelStore(tmp_path / "labels")
+    with pytest.raises(LabelStoreError, match="cannot name a label-store file"):
+        store.write("frame_cuboids", {"x": 1}, scene=scene or None, frame="000" if scene else "..")
+    with pytest.raises(LabelStoreError, match="cannot name a label-store file"):
+        store.read("frame_cuboids", scene=scene or "ok", frame=scene or "..")
+    assert not any(p.is_file() for p in tmp_path.rglob("*"))
+
+
+def test_cli_commands_refuse_bad_scene_names_in_one_line(tmp_path: Path, capsys) -> None:
+    from cm3d_pipeline import cli
+
+    store = LabelStore(tmp_path / "labels")
+    store.write("scene_manifest", {"scene": "ok"}, scene="ok")
+    code = cli.main(["export", "--format", "nuscenes", "--labels", str(tmp_path / "labels"), "--out", str(tmp_path / "out"),
+                     "--scenes", "../../etc"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "'../../etc'" in err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
