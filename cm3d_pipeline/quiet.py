@@ -13,7 +13,7 @@ from pathlib import Path
 # Dagster's BetaWarning / PreviewWarning / SupersessionWarning, matched by message so that
 # quieting does not import Dagster.
 _DAGSTER_WARNINGS = (r".*is currently in (beta|preview)", r".*has been superseded", r".*is deprecated and will be removed")
-_NOISY_LOGGERS = ("alembic", "alembic.runtime.migration", "botocore", "aiobotocore", "s3fs")
+_NOISY_LOGGERS = ("alembic", "alembic.runtime.migration", "botocore", "aiobotocore", "s3fs", "fsspec")
 INSTANCE_YAML = "telemetry:\n  enabled: false\n"
 
 

@@ -73,7 +73,8 @@ def labeled(uploaded: Path, postgres: PostgresServer, tmp_path_factory: pytest.T
 
 def test_cm3d_label_reads_logs_from_the_bucket_and_writes_labels_there(labeled: dict, postgres: PostgresServer) -> None:
     assert f"-> {LABELS}" in labeled["stdout"]
-    assert "Found credentials" not in labeled["stdout"] + labeled["stderr"]  # botocore's INFO lines stay quiet
+    output = labeled["stdout"] + labeled["stderr"]
+    assert "Found credentials" not in output and "BlockCache" not in output  # botocore's and fsspec's INFO lines stay quiet
     store = LabelStore(LABELS)
     for scene in SCENES:
         assert store.frames("fused_pseudo_labels", scene) == ["000", "001"]
