@@ -2,8 +2,10 @@
 
 scene_log_sensor: new or changed `<scene>.mcap` -> add scene (and frame) partitions, run
 ingest_job for that scene. The cursor (scene -> file version) is stored by Dagster, so it
-survives restarts; a changed file is re-ingested. A badly named or unreadable log is reported
-once (per version) in the tick log and skipped; the others are registered.
+survives restarts; a changed file is re-ingested. A badly named or invalid log is reported
+once (per version) in the tick log and skipped; an incomplete one (still being copied: no end
+magic yet) is reported once and tried again every tick until it is whole; the others are
+registered meanwhile.
 scene_frames_sensor: a scene_manifest materialization -> one frames_job run over all frames of
 that scene (a single-run partition range).
 scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its scene.
@@ -15,7 +17,7 @@ import dagster as dg
 from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
 
 from assets.partitions import FRAME_KEYS, SCENES, missing_frame_keys, scene_frame_range_tags
-from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.errors import Cm3dError, IncompleteLogError
 from cm3d_pipeline.scenes import SCENE_NAME_RULE, changed_logs, frame_key
 from cm3d_pipeline.sensors.reader import SceneLog
 from resources.label_store import split_partition_key
@@ -23,6 +25,7 @@ from resources.sensor_logs import SensorLogStore
 
 RANGE_START_TAG = "dagster/asset_partition_range_start"
 SKIPPED_KEY = "~skipped"  # cursor entry of badly named files already reported ("~" cannot start a scene name)
+PENDING_KEY = "~pending"  # cursor entry of logs still being written (incomplete), already reported
 
 def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
     """The discovery sensor, launching `ingest_job` per new or changed scene."""
@@ -40,16 +43,24 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
             if reported.get(log_file.path.name) != log_file.version:
                 context.log.error(f"not registering {log_file.path}: {SCENE_NAME_RULE}; rename the file")
         reported = {f.path.name: f.version for f in skipped}
+        waiting: dict[str, str] = seen.pop(PENDING_KEY, {})
+        still_waiting: dict[str, str] = {}
         new_scenes, frame_counts, run_requests = [], {}, []
         known = set(context.instance.get_dynamic_partitions(SCENES.name))
         for log_file in changed_logs(found, seen):
-            seen[log_file.scene] = log_file.version
             try:
                 with SceneLog(log_file.path) as log:
                     frame_counts[log_file.scene] = log.num_keyframes
-            except Cm3dError as exc:  # a bad log must not stop discovery of the others
+            except IncompleteLogError as exc:  # still being copied (or truncated): tried again every tick, reported once
+                if log_file.scene not in waiting:
+                    context.log.warning(f"waiting for {log_file.path}: {exc.problem}; it is registered once complete")
+                still_waiting[log_file.scene] = log_file.version
+                continue
+            except Cm3dError as exc:  # a bad log must not stop discovery of the others; reported once per version
+                seen[log_file.scene] = log_file.version
                 context.log.error(f"not registering {log_file.path}: {exc}")
                 continue
+            seen[log_file.scene] = log_file.version
             if log_file.scene not in known:
                 new_scenes.append(log_file.scene)
             run_requests.append(dg.RunRequest(partition_key=log_file.scene, run_key=f"{log_file.scene}@{log_file.version}"))
@@ -60,7 +71,7 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
             requests.append(SCENES.build_add_request(new_scenes))
         if frames:
             requests.append(FRAME_KEYS.build_add_request(frames))
-        cursor = {**seen, **({SKIPPED_KEY: reported} if reported else {})}
+        cursor = {**seen, **({SKIPPED_KEY: reported} if reported else {}), **({PENDING_KEY: still_waiting} if still_waiting else {})}
         return dg.SensorResult(run_requests=run_requests, dynamic_partitions_requests=requests, cursor=json.dumps(cursor, sort_keys=True),
                                skip_reason=None if run_requests else f"no new or changed logs in {sensor_logs.directory}")
 

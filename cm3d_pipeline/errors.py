@@ -32,6 +32,10 @@ class SensorLogError(Cm3dError):
         super().__init__(f"{', '.join(where)}: {problem}")
 
 
+class IncompleteLogError(SensorLogError):
+    """A sensor log ends early (too short, no end magic, no summary): truncated, or still being copied."""
+
+
 class DatasetError(Cm3dError):
     """A dataset directory given to an importer is incomplete or malformed."""
 

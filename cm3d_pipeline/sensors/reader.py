@@ -19,7 +19,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from numpy.typing import NDArray
 
 from cm3d_pipeline.boxes import boxes_table
-from cm3d_pipeline.errors import SensorLogError
+from cm3d_pipeline.errors import IncompleteLogError, SensorLogError
 from cm3d_pipeline.geometry import make_transform, quat_to_yaw
 from cm3d_pipeline.sensors import topics
 from cm3d_pipeline.storage import as_path, open_for_reading
@@ -71,7 +71,7 @@ class SceneLog:
             raise SensorLogError(self.path, f"cannot read the MCAP summary ({type(exc).__name__}: {exc})") from exc
         if self._summary is None or self._summary.statistics is None:
             self._file.close()
-            raise SensorLogError(self.path, "the MCAP file has no summary section (truncated or not closed)")
+            raise IncompleteLogError(self.path, "the MCAP file has no summary section (truncated or not closed)")
         self.topics = {ch.topic: ch for ch in self._summary.channels.values()}
         self.info = self._parse_metadata(metadata)
         self._check_topics()
@@ -84,13 +84,13 @@ class SceneLog:
         with open_for_reading(self.path) as f:
             head = f.read(n)
             if size < 2 * n:
-                raise SensorLogError(self.path, f"file is {size} bytes, too short to be an MCAP log")
+                raise IncompleteLogError(self.path, f"file is {size} bytes, too short to be an MCAP log")
             f.seek(size - n)
             tail = f.read(n)
         if head != topics.MCAP_MAGIC:
             raise SensorLogError(self.path, "not an MCAP file (bad magic bytes at the start)")
         if tail != topics.MCAP_MAGIC:
-            raise SensorLogError(self.path, "MCAP file is truncated (no end magic); re-import or re-copy it")
+            raise IncompleteLogError(self.path, "MCAP file is truncated (no end magic); re-import or re-copy it")
 
     def _parse_metadata(self, metadata: dict[str, dict[str, str]]) -> SceneInfo:
         for name in (topics.SCENE_METADATA, topics.KEYFRAMES_METADATA, topics.SWEEPS_METADATA):

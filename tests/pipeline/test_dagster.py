@@ -130,6 +130,29 @@ def test_a_badly_named_log_is_reported_once_and_the_others_are_registered(logs: 
     assert [r.partition_key for r in third.run_requests] == ["drive-01"] and "~skipped" not in json.loads(third.cursor)
 
 
+def test_a_log_still_being_copied_is_reported_once_and_registered_when_whole(logs: Path, tmp_path: Path,
+                                                                             instance: dg.DagsterInstance,
+                                                                             capsys: pytest.CaptureFixture) -> None:
+    whole = write_tiny_log(tmp_path / "source" / "growing.mcap", scene="growing", num_keyframes=2)
+    data = whole.read_bytes()
+    target = logs / "growing.mcap"
+    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    capsys.readouterr()
+    cursor = None
+    for fraction in (0.4, 0.8):  # two ticks while the copy grows
+        target.write_bytes(data[: int(len(data) * fraction)])
+        result = _tick(sensor, instance, cursor, logs)
+        cursor = result.cursor
+        assert "growing" not in [r.partition_key for r in result.run_requests]
+    waits = [line for line in capsys.readouterr().err.splitlines() if "growing.mcap" in line]
+    assert len(waits) == 1 and "WARNING" in waits[0] and "waiting for" in waits[0] and "registered once complete" in waits[0]
+    assert "growing" not in instance.get_dynamic_partitions(SCENES.name)
+    target.write_bytes(data)  # the copy finished
+    done = _tick(sensor, instance, cursor, logs)
+    assert [r.partition_key for r in done.run_requests] == ["growing"] and "~pending" not in json.loads(done.cursor)
+    assert "growing" in instance.get_dynamic_partitions(SCENES.name)
+
+
 def test_frames_sensor_requests_the_whole_scene(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
     register_scene_partitions(instance, {"tiny-a": 3, "tiny-b": 2})
     resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))
