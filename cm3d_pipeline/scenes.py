@@ -75,7 +75,6 @@ def discover_logs(directory: str | Path, skipped: list[LogFile] | None = None) -
     return found
 
 
-
 def select_scenes(directory: str | Path, names: str | None) -> tuple[dict[str, LogFile], list[str]]:
     """The logs of `directory` and the chosen scenes: the comma-separated `names`, or every log.
 

@@ -35,11 +35,11 @@ def _no_ground_truth_note(report: EvaluationReport) -> str:
     if c.total == 0:
         why = "the ground-truth file holds no boxes of the evaluated classes"
     else:
-        reasons = [f"{n} beyond the class ranges" + (f" or --max-range {report.max_range:g} m" if report.max_range else "")
-                   for n in [c.total - c.after_range] if n]
-        reasons += [f"{n} with no LiDAR or radar point" for n in [c.after_range - c.after_points] if n]
-        reasons += [f"{n} bicycles/motorcycles in bike racks" for n in [c.after_points - c.after_bike_racks] if n]
-        why = f"of its {c.total} boxes, " + ", ".join(reasons) + " (the protocol's filters)"
+        cap = f" or --max-range {report.max_range:g} m" if report.max_range else ""
+        dropped = [(c.total - c.after_range, f"beyond the class ranges{cap}"),
+                   (c.after_range - c.after_points, "with no LiDAR or radar point"),
+                   (c.after_points - c.after_bike_racks, "bicycles/motorcycles in bike racks")]
+        why = f"of its {c.total} boxes, " + ", ".join(f"{n} {what}" for n, what in dropped if n) + " (the protocol's filters)"
     return f"NOTE: no ground-truth box is evaluable: {why}; every AP below is 0 by definition"
 
 

@@ -8,6 +8,7 @@ overlap that keyframe's time window.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Literal
 
@@ -60,37 +61,44 @@ class SceneLog:
         self.path = as_path(path)
         if not self.path.is_file():
             raise SensorLogError(self.path, "no such sensor log")
-        self._check_magic()
-        self._file = open_for_reading(self.path)
+        self._file = open_for_reading(self.path)  # one open: a remote log's blocks are fetched once
+        try:
+            self._check_magic()
+            self._read_summary()
+            self._check_topics()
+            self._read_static()
+        except BaseException:
+            self._file.close()
+            raise
+
+    # -- opening and validation ---------------------------------------------------------------
+    def _check_magic(self) -> None:
+        f = self._file
+        size = f.seek(0, os.SEEK_END)
+        n = len(topics.MCAP_MAGIC)
+        f.seek(0)
+        head = f.read(n)
+        if size < 2 * n:
+            raise IncompleteLogError(self.path, f"file is {size} bytes, too short to be an MCAP log")
+        f.seek(size - n)
+        tail = f.read(n)
+        if head != topics.MCAP_MAGIC:
+            raise SensorLogError(self.path, "not an MCAP file (bad magic bytes at the start)")
+        if tail != topics.MCAP_MAGIC:
+            raise IncompleteLogError(self.path, "MCAP file is truncated (no end magic); re-import or re-copy it")
+
+    def _read_summary(self) -> None:
+        self._file.seek(0)
         try:
             self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
             self._summary = self._reader.get_summary()
             metadata = {rec.name: dict(rec.metadata) for rec in self._reader.iter_metadata()}
         except Exception as exc:  # the mcap library raises several unrelated types here
-            self._file.close()
             raise SensorLogError(self.path, f"cannot read the MCAP summary ({type(exc).__name__}: {exc})") from exc
         if self._summary is None or self._summary.statistics is None:
-            self._file.close()
             raise IncompleteLogError(self.path, "the MCAP file has no summary section (truncated or not closed)")
         self.topics = {ch.topic: ch for ch in self._summary.channels.values()}
         self.info = self._parse_metadata(metadata)
-        self._check_topics()
-        self._read_static()
-
-    # -- opening and validation ---------------------------------------------------------------
-    def _check_magic(self) -> None:
-        size = self.path.stat().st_size
-        n = len(topics.MCAP_MAGIC)
-        with open_for_reading(self.path) as f:
-            head = f.read(n)
-            if size < 2 * n:
-                raise IncompleteLogError(self.path, f"file is {size} bytes, too short to be an MCAP log")
-            f.seek(size - n)
-            tail = f.read(n)
-        if head != topics.MCAP_MAGIC:
-            raise SensorLogError(self.path, "not an MCAP file (bad magic bytes at the start)")
-        if tail != topics.MCAP_MAGIC:
-            raise IncompleteLogError(self.path, "MCAP file is truncated (no end magic); re-import or re-copy it")
 
     def _parse_metadata(self, metadata: dict[str, dict[str, str]]) -> SceneInfo:
         for name in (topics.SCENE_METADATA, topics.KEYFRAMES_METADATA, topics.SWEEPS_METADATA):
