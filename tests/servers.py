@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import glob
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import urllib.request
 
 
@@ -51,8 +54,6 @@ def stop_process_group(proc: subprocess.Popen) -> None:
 # -- PostgreSQL (Debian's postgresql package) ---------------------------------------------------
 def postgres_bin_dir() -> str | None:
     """The newest /usr/lib/postgresql/<version>/bin holding initdb and pg_ctl, or None."""
-    import glob
-
     candidates = [d for d in glob.glob("/usr/lib/postgresql/*/bin") if os.path.exists(os.path.join(d, "initdb"))]
     return max(candidates, key=lambda d: int(d.split("/")[-2])) if candidates else None
 
@@ -64,8 +65,6 @@ class PostgresServer:
     """
 
     def __init__(self, bin_dir: str) -> None:
-        import tempfile
-
         self.bin_dir = bin_dir
         self.port = free_port()
         self.root = tempfile.mkdtemp(prefix="cm3d-pg-", dir="/tmp")
@@ -75,8 +74,6 @@ class PostgresServer:
         for folder in (self.data, self.sockets):
             os.mkdir(folder, 0o700)
             if self.as_user:
-                import shutil
-
                 shutil.chown(folder, "postgres", "postgres")
 
     def _run(self, *args: str) -> None:
@@ -117,8 +114,6 @@ class PostgresServer:
                 "CM3D_PG_PASSWORD": "", "CM3D_PG_DB": db}
 
     def stop(self) -> None:
-        import shutil
-
         try:
             self._run(f"{self.bin_dir}/pg_ctl", "-D", self.data, "-m", "fast", "-w", "stop")
         finally:

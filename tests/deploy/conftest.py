@@ -9,12 +9,33 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
+import dagster as dg
 import pytest
 
+from tests.conftest import REPO_ROOT
 from tests.servers import PostgresServer, default_signals, free_port, postgres_bin_dir, stop_process_group
 
 BUCKET = "cm3d-test"
+
+
+def instance_home(folder: Path, *, max_concurrent_runs: int | None = None) -> Path:
+    """A DAGSTER_HOME holding deploy/dagster.yaml (optionally with another run-queue limit)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    text = (REPO_ROOT / "deploy" / "dagster.yaml").read_text()
+    if max_concurrent_runs is not None:
+        assert "max_concurrent_runs: 4" in text
+        text = text.replace("max_concurrent_runs: 4", f"max_concurrent_runs: {max_concurrent_runs}")
+    (folder / "dagster.yaml").write_text(text)
+    return folder
+
+
+def pg_instance(postgres: PostgresServer, db: str, home: Path, monkeypatch: pytest.MonkeyPatch) -> dg.DagsterInstance:
+    """The instance of a DAGSTER_HOME from instance_home, in this process (its yaml reads CM3D_PG_*)."""
+    for key, value in postgres.env(db).items():
+        monkeypatch.setenv(key, value)
+    return dg.DagsterInstance.from_config(str(home))
 
 
 @pytest.fixture(scope="session")

@@ -25,7 +25,7 @@ from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.storage import as_path
 from cm3d_pipeline.synth import SynthConfig, generate_scenes
 from tests.conftest import REPO_ROOT
-from tests.deploy.conftest import BUCKET
+from tests.deploy.conftest import BUCKET, instance_home, pg_instance
 from resources.models import Detector2D, Segmenter
 from resources.settings_file import save_resource_settings
 from tests.servers import PostgresServer, default_signals
@@ -60,7 +60,7 @@ def labeled(uploaded: Path, postgres: PostgresServer, tmp_path_factory: pytest.T
     db = "cm3d_s3"
     postgres.create_database(db)
     home = tmp_path_factory.mktemp("s3home")
-    (home / "dagster.yaml").write_text((REPO_ROOT / "deploy" / "dagster.yaml").read_text())
+    instance_home(home)
     env = {**os.environ, **postgres.env(db), "DAGSTER_HOME": str(home), "CM3D_HOME": str(home / "data")}
     # The code location over the same bucket, with the models `cm3d label` is given below.
     save_resource_settings(home / "data", detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"))
@@ -90,7 +90,8 @@ def test_cm3d_label_reads_logs_from_the_bucket_and_writes_labels_there(labeled: 
     assert postgres.query(labeled["db"], "SELECT status, count(*) FROM runs GROUP BY status") == [("SUCCESS", 7)]
 
 
-def test_two_scene_runs_at_once_on_the_multiprocess_executor_over_the_bucket(labeled: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_two_scene_runs_at_once_on_the_multiprocess_executor_over_the_bucket(labeled: dict, postgres: PostgresServer,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     store = LabelStore(LABELS)
     before = {s: [store.read("fused_pseudo_labels", s, f) for f in ("000", "001")] for s in SCENES}
     # One step process per run at a time: two runs on this 2-core machine already fill it.
@@ -106,9 +107,7 @@ def test_two_scene_runs_at_once_on_the_multiprocess_executor_over_the_bucket(lab
     outputs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
 
-    for key in ("CM3D_PG_HOST", "CM3D_PG_PORT", "CM3D_PG_USER", "CM3D_PG_PASSWORD", "CM3D_PG_DB"):
-        monkeypatch.setenv(key, env[key])
-    instance = dg.DagsterInstance.from_config(str(labeled["home"]))
+    instance = pg_instance(postgres, labeled["db"], labeled["home"], monkeypatch)
     records = instance.get_run_records(dg.RunsFilter(tags={"cm3d/test": "concurrent"}))
     assert sorted(r.dagster_run.tags["dagster/asset_partition_range_start"] for r in records) == [f"000|{s}" for s in SCENES]
     assert all(r.dagster_run.status == dg.DagsterRunStatus.SUCCESS for r in records)

@@ -19,6 +19,7 @@ import dagster as dg
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.deploy.conftest import instance_home, pg_instance
 from tests.servers import PostgresServer, default_signals, stop_process_group
 
 pytestmark = pytest.mark.slow
@@ -27,23 +28,12 @@ DB = "cm3d_demo"
 SCENES = ["synth-0000"]
 
 
-def _instance_home(folder: Path, *, max_concurrent_runs: int | None = None) -> Path:
-    """A DAGSTER_HOME holding deploy/dagster.yaml (optionally with another run-queue limit)."""
-    folder.mkdir(parents=True)
-    text = (REPO_ROOT / "deploy" / "dagster.yaml").read_text()
-    if max_concurrent_runs is not None:
-        assert "max_concurrent_runs: 4" in text
-        text = text.replace("max_concurrent_runs: 4", f"max_concurrent_runs: {max_concurrent_runs}")
-    (folder / "dagster.yaml").write_text(text)
-    return folder
-
-
 @pytest.fixture(scope="module")
 def demo(postgres: PostgresServer, tmp_path_factory: pytest.TempPathFactory) -> dict:
     """`cm3d demo` (1 scene x 2 keyframes, box masks) on a Postgres instance; its folders and env."""
     postgres.create_database(DB)
     root = tmp_path_factory.mktemp("pgdemo")
-    home = _instance_home(root / "dagster-home")
+    home = instance_home(root / "dagster-home")
     out = root / "demo"
     env = {**os.environ, **postgres.env(DB), "DAGSTER_HOME": str(home)}
     done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "demo", "--out", str(out), "--scenes", "1",
@@ -53,12 +43,6 @@ def demo(postgres: PostgresServer, tmp_path_factory: pytest.TempPathFactory) -> 
     return {"home": home, "out": out, "env": env, "stdout": done.stdout}
 
 
-def _pg_instance(demo: dict, monkeypatch: pytest.MonkeyPatch) -> dg.DagsterInstance:
-    for key in ("CM3D_PG_HOST", "CM3D_PG_PORT", "CM3D_PG_USER", "CM3D_PG_PASSWORD", "CM3D_PG_DB"):
-        monkeypatch.setenv(key, demo["env"][key])
-    return dg.DagsterInstance.from_config(str(demo["home"]))
-
-
 def test_cm3d_demo_with_dagster_home_keeps_its_runs_in_postgres(demo: dict, postgres: PostgresServer,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
     assert f"runs in the instance at {demo['home']}" in demo["stdout"]
@@ -66,7 +50,7 @@ def test_cm3d_demo_with_dagster_home_keeps_its_runs_in_postgres(demo: dict, post
     assert postgres.query(DB, "SELECT status, count(*) FROM runs GROUP BY status") == [("SUCCESS", 4)]
     (materialized,) = postgres.query(DB, "SELECT count(*) FROM event_logs WHERE dagster_event_type = 'ASSET_MATERIALIZATION'")[0]
     assert materialized > 0
-    instance = _pg_instance(demo, monkeypatch)
+    instance = pg_instance(postgres, DB, demo["home"], monkeypatch)
     assert instance.get_materialized_partitions(dg.AssetKey("fused_pseudo_labels")) == {f"{f}|{s}" for s in SCENES for f in ("000", "001")}
     assert instance.get_materialized_partitions(dg.AssetKey("scene_export")) == set(SCENES)
     partitions = postgres.query(DB, "SELECT partitions_def_name, count(*) FROM dynamic_partitions GROUP BY 1 ORDER BY 1")
@@ -91,14 +75,14 @@ def test_the_discovery_sensor_reads_its_cursor_back_after_a_daemon_restart(
     demo: dict, postgres: PostgresServer, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Runs the sensors request stay queued (max_concurrent_runs 0): this test is about the ticks.
-    home = _instance_home(tmp_path / "daemon-home", max_concurrent_runs=0)
+    home = instance_home(tmp_path / "daemon-home", max_concurrent_runs=0)
     logs = tmp_path / "data" / "logs"
     logs.mkdir(parents=True)
     for scene in SCENES:
         shutil.copy(demo["out"] / "logs" / f"{scene}.mcap", logs / f"{scene}.mcap")
     env = {**demo["env"], "DAGSTER_HOME": str(home), "CM3D_HOME": str(tmp_path / "data"), "CM3D_DISCOVERY_INTERVAL_S": "1"}
     monkeypatch.setenv("DAGSTER_HOME", str(home))
-    instance = _pg_instance({**demo, "home": home}, monkeypatch)
+    instance = pg_instance(postgres, DB, home, monkeypatch)
 
     def sensor_runs() -> list[str]:
         runs = instance.get_runs(dg.RunsFilter(tags={"dagster/sensor_name": "scene_log_sensor"}))
