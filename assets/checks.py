@@ -19,7 +19,7 @@ import dagster as dg
 import numpy as np
 
 from assets.partitions import FRAMES, SCENES
-from cm3d_pipeline.classes import CLASSES
+from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
 from cm3d_pipeline.labeling import checks
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labelstore import LabelStore
@@ -124,8 +124,10 @@ FRAME_CHECKS = [
     *_box_checks("frame_cuboids", blocking=False, priors=True, what="lifted cuboids"),
     _frame_check("nms_cuboids", _nms_subset, blocking=False, needs_ego=False,
                  description="every NMS output box is one of its frame_cuboids"),
-    *_box_checks("bev_boxes", blocking=False, priors=False, classes=(*CLASSES, "object"), what="LiDAR-only boxes"),
-    *_box_checks("fused_pseudo_labels", blocking=True, priors=True, what="the pseudo-labels pre-training reads"),
+    *_box_checks("bev_boxes", blocking=False, priors=False, classes=(*CLASSES, AGNOSTIC_CLASS), what="LiDAR-only boxes"),
+    # "object": the class-agnostic labels of keyframes without camera images
+    *_box_checks("fused_pseudo_labels", blocking=True, priors=True, classes=(*CLASSES, AGNOSTIC_CLASS),
+                 what="the pseudo-labels pre-training reads"),
 ]
 
 

@@ -3,9 +3,11 @@
 scene_log_sensor: new or changed `<scene>.mcap` -> add scene (and frame) partitions, run
 ingest_job for that scene. The cursor (scene -> file version) is stored by Dagster, so it
 survives restarts; a changed file is re-ingested. A badly named or invalid log is reported
-once (per version) in the tick log and skipped; an incomplete one (still being copied: no end
-magic yet) is reported once and tried again every tick until it is whole; the others are
-registered meanwhile.
+once (per version) and skipped; an incomplete one (still being copied: no end magic yet) is
+reported once and tried again every tick until it is whole; the others are registered meanwhile.
+A report is a line in the tick log and an observation of scene_manifest (on the scene's
+partition, none for a bad name) with the file, its status and the problem, so the asset's page
+in the UI lists every log that was not registered and why.
 scene_frames_sensor: a scene_manifest materialization -> one frames_job run over all frames of
 that scene (a single-run partition range).
 scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its scene.
@@ -27,6 +29,12 @@ RANGE_START_TAG = "dagster/asset_partition_range_start"
 SKIPPED_KEY = "~skipped"  # cursor entry of badly named files already reported ("~" cannot start a scene name)
 PENDING_KEY = "~pending"  # cursor entry of logs still being written (incomplete), already reported
 
+def _report(path: object, status: str, problem: str, scene: str | None = None) -> dg.AssetObservation:
+    """The scene_manifest observation that records a log that was not registered."""
+    return dg.AssetObservation(asset_key="scene_manifest", partition=scene,
+                               metadata={"log": str(path), "status": status, "problem": problem})
+
+
 def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
     """The discovery sensor, launching `ingest_job` per new or changed scene."""
 
@@ -39,9 +47,11 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
             found = sensor_logs.discover(skipped)
         except Cm3dError as exc:
             return dg.SensorResult(skip_reason=str(exc), cursor=context.cursor)
+        events: list[dg.AssetObservation] = []
         for log_file in skipped:  # each badly named file once (again only if it changes); the others go on
             if reported.get(log_file.path.name) != log_file.version:
                 context.log.error(f"not registering {log_file.path}: {SCENE_NAME_RULE}; rename the file")
+                events.append(_report(log_file.path, "badly named", f"{SCENE_NAME_RULE}; rename the file"))
         reported = {f.path.name: f.version for f in skipped}
         waiting: dict[str, str] = seen.pop(PENDING_KEY, {})
         still_waiting: dict[str, str] = {}
@@ -54,11 +64,13 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
             except IncompleteLogError as exc:  # still being copied (or truncated): tried again every tick, reported once
                 if log_file.scene not in waiting:
                     context.log.warning(f"waiting for {log_file.path}: {exc.problem}; it is registered once complete")
+                    events.append(_report(log_file.path, "waiting", exc.problem, log_file.scene))
                 still_waiting[log_file.scene] = log_file.version
                 continue
             except Cm3dError as exc:  # a bad log must not stop discovery of the others; reported once per version
                 seen[log_file.scene] = log_file.version
                 context.log.error(f"not registering {log_file.path}: {exc}")
+                events.append(_report(log_file.path, "rejected", str(exc), log_file.scene))
                 continue
             seen[log_file.scene] = log_file.version
             if log_file.scene not in known:
@@ -72,7 +84,8 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
         if frames:
             requests.append(FRAME_KEYS.build_add_request(frames))
         cursor = {**seen, **({SKIPPED_KEY: reported} if reported else {}), **({PENDING_KEY: still_waiting} if still_waiting else {})}
-        return dg.SensorResult(run_requests=run_requests, dynamic_partitions_requests=requests, cursor=json.dumps(cursor, sort_keys=True),
+        return dg.SensorResult(run_requests=run_requests, dynamic_partitions_requests=requests, asset_events=events,
+                               cursor=json.dumps(cursor, sort_keys=True),
                                skip_reason=None if run_requests else f"no new or changed logs in {sensor_logs.directory}")
 
     return scene_log_sensor

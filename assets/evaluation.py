@@ -10,6 +10,7 @@ from assets._frames import scene_boxes
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
 from cm3d_pipeline.ablation import collect_table, markdown_table
+from cm3d_pipeline.boxes import classified
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, pr_curve_png, samples_from_manifest
 from cm3d_pipeline.evaluation.runner import EvaluationReport
@@ -31,17 +32,28 @@ def _report_metadata(report: EvaluationReport) -> dict[str, object]:
     }
 
 
+def _evaluate(pred: pa.Table, gt: pa.Table, samples: list) -> tuple[EvaluationReport, dict]:
+    """The nuScenes report of the classified boxes, and the result dict with the class-agnostic
+    metrics of every box (the LiDAR-only "object" labels of camera-less keyframes included)."""
+    report = evaluate_box_tables(classified(pred), gt, samples)
+    agnostic = evaluate_box_tables(pred, gt, samples, protocol="class-agnostic").to_dict()
+    lidar_only = pred.num_rows - classified(pred).num_rows
+    return report, {**report.to_dict(), "class_agnostic": {k: agnostic[k] for k in ("mAP", "NDS", "per_class_AP")},
+                    "class_agnostic_boxes": lidar_only}
+
+
 @dg.asset(
     partitions_def=SCENES,
     ins={PREDICTIONS: dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "scene_ground_truth": dg.AssetIn(), "scene_manifest": dg.AssetIn()},
-    code_version="1",
+    code_version="2",
     group_name="evaluation",
     backfill_policy=dg.BackfillPolicy.single_run(),
 )
 def pseudo_label_eval(
     context: dg.AssetExecutionContext, fused_pseudo_labels: dict, scene_ground_truth: dict, scene_manifest: dict
 ) -> dict[str, dict]:
-    """nuScenes metrics (mAP, NDS, TP errors, per-class AP) of each scene's pseudo-labels; PR curves in the UI."""
+    """nuScenes metrics (mAP, NDS, TP errors, per-class AP) of each scene's pseudo-labels, and their
+    class-agnostic mAP/NDS (which also scores the LiDAR-only labels of camera-less keyframes); PR curves in the UI."""
     out: dict[str, dict] = {}
     last_report = None
     for scene, manifest in scene_manifest.items():
@@ -49,10 +61,11 @@ def pseudo_label_eval(
             out[scene] = {"evaluated": False, "reason": "the log has no ground truth"}
             continue
         pred = scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels)
-        last_report = evaluate_box_tables(pred, scene_ground_truth[scene], samples_from_manifest(manifest))
-        out[scene] = {"evaluated": True, **last_report.to_dict()}
+        last_report, out[scene] = _evaluate(pred, scene_ground_truth[scene], samples_from_manifest(manifest))
+        out[scene] = {"evaluated": True, **out[scene]}
     if len(out) == 1 and last_report is not None:
-        context.add_output_metadata(_report_metadata(last_report))
+        context.add_output_metadata({**_report_metadata(last_report),
+                                     "class_agnostic_mAP": float(next(iter(out.values()))["class_agnostic"]["mAP"])})
     else:
         context.add_output_metadata({"scenes": len(out), "evaluated": sum(v["evaluated"] for v in out.values())})
     return out
@@ -64,7 +77,7 @@ def pseudo_label_eval(
         "scene_ground_truth": dg.AssetIn(partition_mapping=dg.AllPartitionMapping()),
         "scene_manifest": dg.AssetIn(partition_mapping=dg.AllPartitionMapping()),
     },
-    code_version="1",
+    code_version="2",
     group_name="evaluation",
 )
 def pseudo_label_eval_all(
@@ -81,9 +94,10 @@ def pseudo_label_eval_all(
     if not samples:
         context.add_output_metadata({"evaluated": False})
         return {"evaluated": False, "reason": "no scene with ground truth"}
-    report = evaluate_box_tables(pa.concat_tables(preds), pa.concat_tables(gts), samples)
-    context.add_output_metadata({"scenes": len(gts), **_report_metadata(report)})
-    return {"evaluated": True, "scenes": len(gts), **report.to_dict()}
+    report, result = _evaluate(pa.concat_tables(preds), pa.concat_tables(gts), samples)
+    context.add_output_metadata({"scenes": len(gts), **_report_metadata(report),
+                                 "class_agnostic_mAP": float(result["class_agnostic"]["mAP"])})
+    return {"evaluated": True, "scenes": len(gts), **result}
 
 
 

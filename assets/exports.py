@@ -24,7 +24,7 @@ class SceneExportConfig(dg.Config):
     partitions_def=SCENES,
     ins={PREDICTIONS: dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "scene_manifest": dg.AssetIn(),
          "scene_ground_truth": dg.AssetIn()},
-    code_version="1",
+    code_version="2",
     group_name="exports",
     backfill_policy=dg.BackfillPolicy.single_run(),
     kinds={"mcap", "json"},
@@ -44,6 +44,6 @@ def scene_export(
                                    "export_dir": dg.MetadataValue.path(str(out_dir))}
     if len(out) == 1:
         files = next(iter(out.values()))
-        metadata.update({key: dg.MetadataValue.path(files[key]) for key in ("foxglove", "results_json", "gt_json") if files[key]})
+        metadata.update({key: dg.MetadataValue.path(files[key]) for key in ("foxglove", "results_json", "agnostic_results_json", "gt_json") if files[key]})
     context.add_output_metadata(metadata)
     return out

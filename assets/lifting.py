@@ -19,7 +19,7 @@ from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
-from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, load_calibration
+from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, lidar_only_labels, load_calibration
 from cm3d_pipeline.labeling.lanes import LaneIndex
 from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame
 from cm3d_pipeline.labeling.nms3d import nms_3d
@@ -109,27 +109,41 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
     return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="2", with_manifest=False, deps=["fusion_calibration"])
+@frame_asset(GROUP, code_version="3", deps=["fusion_calibration"])
 def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSettings, label_store: LabelStoreRoot,
-                        nms_cuboids: dict[str, pa.Table], bev_boxes: dict[str, pa.Table]) -> dg.Output:
+                        scene_manifest: dict[str, dict], nms_cuboids: dict[str, pa.Table],
+                        bev_boxes: dict[str, pa.Table]) -> dg.Output:
     """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global).
 
-    The LiDAR-only scores are calibrated by the `fusion_calibration` asset when it is materialized
-    (and `fusion.use_calibration` is on), else left as they are: a refit marks this stage stale.
+    A keyframe without camera images gets its LiDAR-only boxes instead, class "object"
+    (`fusion.label_lidar_only_frames`). The LiDAR-only scores are calibrated by the
+    `fusion_calibration` asset when it is materialized (and `fusion.use_calibration` is on),
+    else left as they are: a refit marks this stage stale.
     """
     cfg = labeling.config().fusion
     artifact = label_store.store.find("fusion_calibration") if cfg.use_calibration else None
     calibration = load_calibration(artifact) if artifact is not None else ScoreCalibration()
+    lidar_only = _lidar_only_keys(context, scene_manifest) if cfg.label_lidar_only_frames else set()
     out: dict[str, pa.Table] = {}
     stats: Counter = Counter()
     for key, boxes in nms_cuboids.items():
-        result = fuse_boxes(boxes, bev_boxes.get(key, empty_boxes()), calibration, cfg)
+        lidar = bev_boxes.get(key, empty_boxes())
+        result = lidar_only_labels(lidar, calibration) if key in lidar_only else fuse_boxes(boxes, lidar, calibration, cfg)
         out[key] = result.boxes
         stats.update(result.stats)
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
                                  "fusion": dg.MetadataValue.json(dict(stats)), "enabled": cfg.enabled,
                                  "calibration": dg.MetadataValue.json(calibration.to_dict())})
     return versioned_output(context, out, stage_settings("fused_pseudo_labels", {"labeling": labeling}))
+
+
+def _lidar_only_keys(context: dg.AssetExecutionContext, manifests: dict[str, dict]) -> set[str]:
+    """Requested partitions whose keyframe has no camera image (manifest `images_per_keyframe` 0)."""
+    keys = set()
+    for scene, frames in frames_by_scene(context, manifests).items():
+        images = manifests[scene].get("images_per_keyframe")
+        keys.update(key for key, index in frames if images is not None and images[index] == 0)
+    return keys
 
 
 LIFTING_ASSETS = [lidar_sweeps, frame_cuboids, nms_cuboids, bev_boxes, fused_pseudo_labels]

@@ -9,7 +9,7 @@ from resources.sensor_logs import SensorLogStore
 
 @dg.asset(
     partitions_def=SCENES,
-    code_version="1",
+    code_version="2",
     group_name="scenes",
     backfill_policy=dg.BackfillPolicy.single_run(),
     kinds={"mcap"},
@@ -35,6 +35,7 @@ def scene_manifest(context: dg.AssetExecutionContext, sensor_logs: SensorLogStor
             "keyframes": m["num_keyframes"], "sweeps": m["num_sweeps"], "cameras": len(m["cameras"]),
             "duration_s": round(m["duration_s"], 2), "dataset": m["dataset"],
             "has_annotations": m["has_annotations"], "lanes": m["num_lanes"],
+            "lidar_only_keyframes": sum(n == 0 for n in m["images_per_keyframe"]),
         })
     context.add_output_metadata(metadata)
     # the version ignores where the log lies: moving the data root re-labels nothing

@@ -11,6 +11,8 @@ import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
+from cm3d_pipeline.classes import AGNOSTIC_CLASS
+
 BOX_SCHEMA = pa.schema(
     [
         ("scene", pa.string()),
@@ -67,6 +69,18 @@ def boxes_table(columns: dict[str, object]) -> pa.Table:
             raise ValueError(f"box column {field.name!r} has {len(value)} rows, expected {n}")
         arrays.append(pa.array(value, type=field.type))
     return pa.Table.from_arrays(arrays, schema=BOX_SCHEMA)
+
+
+def classified(boxes: pa.Table) -> pa.Table:
+    """The boxes that have a detection class: without the class-agnostic ("object") ones."""
+    names = boxes.column("class").to_numpy(zero_copy_only=False)
+    return boxes.filter(pa.array(names != AGNOSTIC_CLASS)) if (names == AGNOSTIC_CLASS).any() else boxes
+
+
+def as_class_agnostic(boxes: pa.Table) -> pa.Table:
+    """Every box relabelled to the class-agnostic class "object"."""
+    index = boxes.schema.get_field_index("class")
+    return boxes.set_column(index, "class", pa.array([AGNOSTIC_CLASS] * boxes.num_rows, boxes.schema.field(index).type))
 
 
 def box_corners(center: NDArray, lwh: NDArray, yaw: NDArray) -> NDArray:

@@ -16,6 +16,9 @@ CLASSES: tuple[str, ...] = (
 
 CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
 
+AGNOSTIC_CLASS = "object"
+"""The class of boxes nothing classified (LiDAR-only boxes); scored by the class-agnostic protocol."""
+
 
 def check_class(name: str, *, where: str) -> str:
     """Return `name` if it is one of the 10 classes, else raise naming `where` it came from."""

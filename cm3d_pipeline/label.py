@@ -2,17 +2,21 @@
 
 Registers the logs as scene/frame partitions, materializes every per-frame stage and the scene
 rollups (one frames run per scene, as the sensors would launch them), then prints per scene
-the label counts and, where the log has ground truth, the pseudo-labels' mAP/NDS.
+the label counts and, where the log has ground truth, the pseudo-labels' mAP/NDS. A scene whose
+log cannot be read or whose run fails is reported (FAILED, with the stage's error) and the others
+go on; the exit code is then 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections import Counter
 
 from cm3d_pipeline import paths
+from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.storage import as_path, exists_dir, is_remote
 
@@ -64,16 +68,34 @@ def run(args: argparse.Namespace) -> int:
               "segmenter": Segmenter(backend=args.segmenter, weights=args.segmenter_weights, device=args.device),
               "labeling": labeling}
     start = time.perf_counter()
-    results = run_scenes(instance, log_dir, label_dir, scenes, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
+    results = run_scenes(instance, log_dir, label_dir, scenes, resources=models, log_level="DEBUG" if args.verbose else "WARNING",
+                         keep_going=True)
     store = LabelStore(label_dir)
-    print(f"labeled {sum(r.num_frames for r in results)} keyframes of {len(results)} scenes in "
+    done = [r for r in results if r.error is None]
+    print(f"labeled {sum(r.num_frames for r in done)} keyframes of {len(done)} scenes in "
           f"{time.perf_counter() - start:.1f} s (detector {args.detector}, segmenter {args.segmenter}) -> {label_dir}")
     for result in results:
+        if result.error is not None:
+            print(f"scene {result.scene}: FAILED: {result.error}")
+            continue
         counts = Counter(c for _, t in store.iter_frames("fused_pseudo_labels", result.scene) for c in t.column("class").to_pylist())
         line = (f"scene {result.scene}: {result.num_frames} keyframes, {sum(counts.values())} pseudo-labels "
                 f"({', '.join(f'{c} {n}' for c, n in counts.most_common())})")
         metrics = store.read("pseudo_label_eval", result.scene)
-        line += f"; mAP {metrics['mAP']:.3f} NDS {metrics['NDS']:.3f}" if metrics.get("evaluated") else "; no ground truth"
+        agnostic_only = bool(counts) and set(counts) == {AGNOSTIC_CLASS}
+        if metrics.get("evaluated"):
+            if not agnostic_only:
+                line += f"; mAP {metrics['mAP']:.3f} NDS {metrics['NDS']:.3f},"
+            if "class_agnostic" in metrics:
+                line += f" class-agnostic mAP {metrics['class_agnostic']['mAP']:.3f}"
+            if agnostic_only:
+                line += " (no camera images: LiDAR-only, class-agnostic labels)"
+        else:
+            line += "; no ground truth"
         print(line + f"; {result.seconds:.1f} s")
     print(f"runs in the Dagster instance at {instance.root_directory}; browse: dagster dev -w workspace.yaml")
+    failed = [r.scene for r in results if r.error is not None]
+    if failed:
+        print(f"{len(failed)} of {len(results)} scenes failed ({', '.join(failed)}); the others are labeled", file=sys.stderr)
+        return 1
     return 0

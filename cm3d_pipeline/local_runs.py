@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import dagster as dg
 
+from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.storage import as_path
@@ -30,6 +31,13 @@ class SceneRunResult:
     num_frames: int
     run_ids: tuple[str, ...]
     seconds: float
+    error: str | None = None  # why the scene failed (keep_going), one line
+
+
+def failure_message(exc: BaseException) -> str:
+    """One line saying why a stage failed: the stage's own error, not Dagster's wrapper."""
+    inner = getattr(exc, "user_exception", None) or exc.__cause__ or exc
+    return " ".join(str(inner).split()) or type(inner).__name__
 
 
 def quiet_run_config(log_level: str) -> dict[str, Any]:
@@ -47,6 +55,7 @@ def run_scenes(
     labeling_overrides: dict[str, Any] | None = None,
     export_dir: str | Path | None = None,
     log_level: str = "INFO",
+    keep_going: bool = False,
 ) -> list[SceneRunResult]:
     """Materialize every stage for the given scenes (default: all logs in `log_dir`).
 
@@ -57,9 +66,13 @@ def run_scenes(
             (the `labeling` resource of these runs).
         export_dir: where scene_export writes (default: `exports` beside `label_root`).
         log_level: level of Dagster's console logger for these runs ("DEBUG" shows every event).
+        keep_going: a scene whose log cannot be read or whose run fails gets a result with its
+            `error` and the next scene goes on; the summary run is then left out (it needs every
+            registered scene).
 
     Raises:
-        dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
+        dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails
+        and not `keep_going`; SensorLogError for an unreadable log, likewise.
     """
     from assets.checks import ASSET_CHECKS
     from assets.partitions import register_scene_partitions, scene_frame_range_tags
@@ -67,10 +80,16 @@ def run_scenes(
 
     found = discover_logs(log_dir)
     chosen = scenes if scenes is not None else sorted(found)
-    counts = {}
+    counts, results = {}, []
     for scene in chosen:
-        with SceneLog(found[scene].path) as log:
-            counts[scene] = log.num_keyframes
+        try:
+            with SceneLog(found[scene].path) as log:
+                counts[scene] = log.num_keyframes
+        except Cm3dError as exc:
+            if not keep_going:
+                raise
+            logger.error("scene %s: not labeled: %s", scene, exc)
+            results.append(SceneRunResult(scene, 0, (), 0.0, error=str(exc)))
     register_scene_partitions(instance, counts)
     from resources.labeling import LabelingSettings
 
@@ -84,18 +103,29 @@ def run_scenes(
     def materialize(selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:
         return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=res, **kwargs)
 
-    results = []
-    for scene in chosen:
+    for scene in counts:
         start = time.perf_counter()
         logger.info("scene %s: %d keyframes", scene, counts[scene])
-        runs = [
-            materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet),
-            materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet),
-            materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config),
+        steps = [
+            lambda: materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet),
+            lambda: materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet),
+            lambda: materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config),
         ]
-        results.append(SceneRunResult(scene, counts[scene], tuple(r.run_id for r in runs), time.perf_counter() - start))
-    materialize(d.SUMMARY_ASSETS, run_config=quiet)
-    return results
+        run_ids: list[str] = []
+        try:
+            for step in steps:
+                run_ids.append(step().run_id)
+        except Exception as exc:  # a stage's error, wrapped by Dagster
+            if not keep_going:
+                raise
+            logger.error("scene %s: not labeled: %s", scene, failure_message(exc))
+            results.append(SceneRunResult(scene, counts[scene], tuple(run_ids), time.perf_counter() - start,
+                                          error=failure_message(exc)))
+            continue
+        results.append(SceneRunResult(scene, counts[scene], tuple(run_ids), time.perf_counter() - start))
+    if not any(r.error for r in results):
+        materialize(d.SUMMARY_ASSETS, run_config=quiet)
+    return sorted(results, key=lambda r: chosen.index(r.scene))
 
 
 @dataclass(frozen=True)

@@ -109,6 +109,8 @@ def build_manifest(log: SceneLog) -> dict:
         "keyframe_ego_translation": [list(kf.ego_pose[:3]) if kf.ego_pose else None for kf in info.keyframes],
         "cameras": list(info.cameras),
         "images_per_camera": images_per_camera,
+        # 0 marks a LiDAR-only keyframe: its labels are the class-agnostic LiDAR-only boxes.
+        "images_per_keyframe": [sum(t is not None for t in kf.camera_timestamps_ns.values()) for kf in info.keyframes],
         "start_ns": start,
         "end_ns": end,
         "duration_s": (end - start) / 1e9,

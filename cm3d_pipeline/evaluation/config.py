@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from cm3d_pipeline.classes import CLASSES
+from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
 from cm3d_pipeline.evaluation.errors import EvaluationConfigError
 
 ATTRIBUTE_NAMES: tuple[str, ...] = (
@@ -42,7 +42,6 @@ ORIENTATION_PERIOD_RAD: dict[str, float] = {"barrier": math.pi}
 
 BIKE_RACK_CLASSES: tuple[str, ...] = ("bicycle", "motorcycle")
 
-AGNOSTIC_CLASS = "object"
 
 # Waymo-style IoU thresholds: vehicles 0.7, pedestrians and cyclists 0.5. Cones and barriers are
 # not in Waymo's taxonomy and are not evaluated by default (see docs/evaluation.md).

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cm3d_pipeline.classes import CLASSES
+from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
 from cm3d_pipeline.evaluation.boxset import BoxSet, yaw_from_quaternions
 from cm3d_pipeline.evaluation.config import ATTRIBUTE_NAMES
 from cm3d_pipeline.evaluation.errors import EvaluationInputError
@@ -264,7 +264,8 @@ class _Parser:
             self.vectors("translation", 3),
             size,
             yaw_from_quaternions(rotation),
-            self.names("detection_name", CLASSES),
+            # predictions may hold class-agnostic boxes, which only --protocol class-agnostic scores
+            self.names("detection_name", CLASSES if self.is_gt else CLASSES + (AGNOSTIC_CLASS,)),
             velocity=self.vectors("velocity", 2, allow_nan=self.is_gt),
             detection_score=self.scalars("detection_score", integer=False, default=-1.0 if self.is_gt else ...),
             attribute_name=self.names("attribute_name", ATTRIBUTE_NAMES + ("",)),

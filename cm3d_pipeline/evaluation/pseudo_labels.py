@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from cm3d_pipeline.classes import CLASSES
+from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
 from cm3d_pipeline.evaluation.loaders import parse_ground_truth, parse_predictions
 from cm3d_pipeline.evaluation.results_json import SampleRecord, boxes_to_ground_truth, boxes_to_results, finite_velocities
 from cm3d_pipeline.evaluation.runner import EvaluationReport, Protocol, evaluate
@@ -69,7 +69,7 @@ def pr_curve_png(report: EvaluationReport, threshold_m: float = 2.0, size: tuple
     curves = report.curves or {}
     aps = getattr(report.metrics, "label_aps", {})
     row = 0
-    for k, name in enumerate(CLASSES + ("object",)):
+    for k, name in enumerate(CLASSES + (AGNOSTIC_CLASS,)):
         curve = curves.get((name, threshold_m))
         if curve is None or not np.any(curve.confidence):
             continue

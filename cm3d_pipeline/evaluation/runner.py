@@ -3,7 +3,9 @@
 This is what `cm3d eval` and the evaluation assets call. The steps follow the devkit's
 `DetectionEval`: the 500-box limit is checked on the raw predictions, the sample sets must
 agree, ground truth and predictions are filtered (class ranges from the ego, `num_pts == 0`,
-bike racks when given), then the protocol runs.
+bike racks when given), then the protocol runs. Predictions of the class-agnostic class
+"object" (LiDAR-only labels) are scored only by the class-agnostic protocol, within the largest
+class range.
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from numpy.typing import ArrayLike
 
-from cm3d_pipeline.evaluation.config import NUSCENES_DETECTION, DetectionConfig, WaymoConfig
-from cm3d_pipeline.evaluation.errors import EvaluationConfigError
+from cm3d_pipeline.classes import AGNOSTIC_CLASS
+from cm3d_pipeline.evaluation.config import NUSCENES_DETECTION, DetectionConfig, WaymoConfig, class_agnostic_config
+from cm3d_pipeline.evaluation.errors import EvaluationConfigError, EvaluationInputError
 from cm3d_pipeline.evaluation.filters import FilterCounts, align_samples, check_box_limit, filter_boxes
 from cm3d_pipeline.evaluation.loaders import LoadedBoxes, load_ground_truth, load_predictions
 from cm3d_pipeline.evaluation.metrics import DetectionMetrics, MetricCurve
@@ -97,7 +101,8 @@ def evaluate(
         source: Name of the prediction file, for error messages.
 
     Raises:
-        TooManyBoxesError, SampleMismatchError, EvaluationConfigError.
+        TooManyBoxesError, SampleMismatchError, EvaluationConfigError, EvaluationInputError (class-agnostic
+            boxes under a per-class protocol).
     """
     if protocol not in PROTOCOLS:
         raise EvaluationConfigError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
@@ -106,6 +111,11 @@ def evaluate(
     if isinstance(config, WaymoConfig) != (protocol == "waymo"):
         raise EvaluationConfigError(f"protocol {protocol!r} cannot use a {type(config).__name__}")
     check_box_limit(pred.boxes, config.max_boxes_per_sample, source=source)
+    agnostic = int(np.sum(pred.boxes.original_name == AGNOSTIC_CLASS))
+    if agnostic and protocol != "class-agnostic":
+        raise EvaluationInputError(source, f"{agnostic} boxes have the class-agnostic class {AGNOSTIC_CLASS!r} (LiDAR-only "
+                                           f"labels, or a `cm3d export --class-agnostic` file): score them with "
+                                           f"--protocol class-agnostic", field="detection_name")
     gt_boxes, pred_boxes, missing = align_samples(
         gt.boxes, pred.boxes, source=source, allow_missing=allow_missing_samples
     )
@@ -113,8 +123,11 @@ def evaluate(
         logger.warning("%d ground-truth samples are missing from %s; evaluating the other %d",
                        len(missing), source, len(gt_boxes.sample_tokens))
     filt = {"max_range": max_range, "bike_racks": bike_racks}
+    class_range = dict(config.class_range)
+    if protocol == "class-agnostic":  # a box nothing classified is kept within the largest class range
+        class_range[AGNOSTIC_CLASS] = class_agnostic_config(config).class_range[AGNOSTIC_CLASS]
     gt_boxes, gt_counts = filter_boxes(gt_boxes, gt.ego_positions, config.class_range, **filt)
-    pred_boxes, pred_counts = filter_boxes(pred_boxes, gt.ego_positions, config.class_range, **filt)
+    pred_boxes, pred_counts = filter_boxes(pred_boxes, gt.ego_positions, class_range, **filt)
     metrics: DetectionMetrics | WaymoMetrics
     curves = None
     if isinstance(config, WaymoConfig):

@@ -4,7 +4,9 @@ Reads boxes from the label store (`<labels>/<asset>/<scene>/<frame>.parquet`) an
 (`scene_manifest`), and writes into `--out`, printing each path:
 - `--format foxglove`: `<scene>_pseudo_labels.mcap`, the scene's log (from `--logs`) plus the boxes;
 - `--format nuscenes`: `<scene>_results.json` and, when the scene has ground truth,
-  `<scene>_gt.json` (from the stored `scene_ground_truth`, else read from the log in `--logs`).
+  `<scene>_gt.json` (from the stored `scene_ground_truth`, else read from the log in `--logs`);
+  with `--class-agnostic`, `<scene>_results_class_agnostic.json`: every box as class "object"
+  (the LiDAR-only labels of camera-less keyframes included), for `cm3d eval --protocol class-agnostic`.
 Errors are `Cm3dError`s naming the scene and file; `cm3d` turns them into exit code 2.
 """
 
@@ -39,6 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="OUT_DIR", help="folder to write the exports into")
     parser.add_argument("--scenes", metavar="A,B", help="comma-separated scenes (default: every scene stored for --asset)")
     parser.add_argument("--asset", default=DEFAULT_ASSET, help=f"the per-frame box asset to export (default {DEFAULT_ASSET})")
+    parser.add_argument("--class-agnostic", action="store_true",
+                        help="nuscenes: write every box as class 'object' into <scene>_results_class_agnostic.json "
+                             "(includes the LiDAR-only labels of keyframes without images; score with "
+                             "cm3d eval --protocol class-agnostic)")
 
 
 def run(args: argparse.Namespace, *, stream: TextIO | None = None) -> int:
@@ -57,6 +63,8 @@ def run(args: argparse.Namespace, *, stream: TextIO | None = None) -> int:
         raise ExportError(as_path(args.labels) / args.asset, "no scene has stored boxes; materialize the asset first")
     if args.export_format == "foxglove" and not args.logs:
         raise ExportError("cm3d export", "--format foxglove needs --logs LOG_DIR (the input sensor logs)")
+    if args.export_format == "foxglove" and args.class_agnostic:
+        raise ExportError("cm3d export", "--class-agnostic applies to --format nuscenes (Foxglove shows every box's class)")
     for scene in scenes:
         for path in _export_scene(store, scene, args):
             out.write(f"{path}\n")
@@ -81,7 +89,12 @@ def _export_scene(store: LabelStore, scene: str, args: argparse.Namespace) -> li
     if args.export_format == "foxglove":
         log_path = as_path(args.logs) / f"{scene}.mcap"
         return [export_foxglove(log_path, boxes, layout.foxglove_path(args.out, scene))]
-    written = export_nuscenes(boxes, manifest, args.out, gt=_ground_truth(store, scene, manifest, args.logs))
+    written = export_nuscenes(boxes, manifest, args.out, gt=_ground_truth(store, scene, manifest, args.logs),
+                              class_agnostic=args.class_agnostic)
+    if written.num_left_out:
+        logger.warning("scene %s: %d class-agnostic boxes (labels of keyframes without camera images) are not in %s; "
+                       "add --class-agnostic to export every box for cm3d eval --protocol class-agnostic", scene,
+                       written.num_left_out, written.results_json.name)
     return [written.results_json] + ([written.gt_json] if written.gt_json is not None else [])
 
 

@@ -21,7 +21,8 @@ class SceneExport:
     Attributes:
         scene: The scene (partition key, log file stem).
         foxglove: `<scene>_pseudo_labels.mcap`.
-        results_json: `<scene>_results.json`.
+        results_json: `<scene>_results.json` (the boxes with a detection class).
+        agnostic_results_json: `<scene>_results_class_agnostic.json` (every box, class "object").
         gt_json: `<scene>_gt.json`, or None when the scene has no ground truth.
         num_boxes: Pseudo-label boxes exported.
     """
@@ -29,19 +30,22 @@ class SceneExport:
     scene: str
     foxglove: Path
     results_json: Path
+    agnostic_results_json: Path
     gt_json: Path | None
     num_boxes: int
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: paths as strings, `gt_json` None when absent."""
         return {"foxglove": str(self.foxglove), "results_json": str(self.results_json),
+                "agnostic_results_json": str(self.agnostic_results_json),
                 "gt_json": None if self.gt_json is None else str(self.gt_json), "boxes": self.num_boxes}
 
 
 def export_scene(
     log_path: str | Path, boxes: pa.Table, manifest: Mapping[str, Any], out_dir: str | Path, gt: pa.Table | None = None
 ) -> SceneExport:
-    """Write a scene's Foxglove MCAP and nuScenes JSON files into `out_dir` (see `cm3d_pipeline.exports.layout`).
+    """Write a scene's Foxglove MCAP and nuScenes JSON files (per-class and class-agnostic) into `out_dir`
+    (see `cm3d_pipeline.exports.layout`).
 
     Args:
         log_path: The scene's sensor log.
@@ -55,6 +59,7 @@ def export_scene(
     """
     scene = str(manifest["scene"])
     nusc = export_nuscenes(boxes, manifest, out_dir, gt=gt)
+    agnostic = export_nuscenes(boxes, manifest, out_dir, class_agnostic=True)
     fox = export_foxglove(log_path, boxes, layout.foxglove_path(out_dir, scene))
-    return SceneExport(scene=scene, foxglove=fox, results_json=nusc.results_json, gt_json=nusc.gt_json,
-                       num_boxes=boxes.num_rows)
+    return SceneExport(scene=scene, foxglove=fox, results_json=nusc.results_json, agnostic_results_json=agnostic.results_json,
+                       gt_json=nusc.gt_json, num_boxes=boxes.num_rows)

@@ -2,7 +2,7 @@
 
 A log directory (`<split>/<log_id>/`) holds `sensors/lidar/<ts>.feather` (x, y, z float16 in
 the egovehicle frame, intensity uint8, laser_number, offset_ns), `city_SE3_egovehicle.feather`,
-`calibration/egovehicle_SE3_sensor.feather` and `intrinsics.feather`, optionally
+and optionally `calibration/egovehicle_SE3_sensor.feather` and `intrinsics.feather`,
 `sensors/cameras/<camera>/<ts>.jpg`, `annotations.feather` and `map/log_map_archive_*.json`.
 
 - AV2 sweeps are already in the egovehicle frame (both LiDARs merged), so the log's
@@ -10,6 +10,8 @@ the egovehicle frame, intensity uint8, laser_number, offset_ns), `city_SE3_egove
 - Cameras are named CAM_<AV2 NAME> (e.g. CAM_RING_FRONT_CENTER); every calibrated camera is
   declared, images are optional per camera: a keyframe gets, per camera, the image nearest in
   time within `max_image_offset_ms`, with the ego pose at the image's own time.
+- A log without `calibration/`, or without any image, is imported LiDAR-only with one warning:
+  its keyframes get the class-agnostic LiDAR-only boxes as labels (docs/importers.md).
 - Keyframes: every annotated sweep (every `keyframe_every`-th); all sweeps are kept. A log
   without annotations.feather gets every (subsampled) sweep as an unannotated keyframe.
 - Boxes, classes, velocities, attributes: see `_av2_annotations`; lanes: `_av2_map`.
@@ -96,7 +98,8 @@ def read_sweep(path: Path) -> tuple[NDArray, NDArray]:
 def plan_log(log_dir: Path, *, keyframe_every: int = 1, max_image_offset_ns: int = 100_000_000) -> ScenePlan:
     """The plan of one log (see module docstring); reads poses, calibration, annotations, map."""
     poses = read_poses(log_dir / POSES_FILE)
-    cameras = read_cameras(log_dir / "calibration")
+    calib_dir = log_dir / "calibration"
+    cameras = read_cameras(calib_dir) if calib_dir.is_dir() else {}
     sweep_files = _timestamped_files(log_dir / "sensors" / "lidar", ".feather")
     if not sweep_files:
         raise DatasetError(log_dir / "sensors" / "lidar", "no LiDAR sweeps (<timestamp_ns>.feather)")
@@ -107,6 +110,10 @@ def plan_log(log_dir: Path, *, keyframe_every: int = 1, max_image_offset_ns: int
     boxes, dropped = ({}, None) if annotations is None else _av2_annotations.keyframe_boxes(
         annotations, poses, kf_times, log_dir.name, ann_path)
     images, camera_times = _images(log_dir, cameras, kf_times, poses, max_image_offset_ns)
+    if not images:
+        why = "no calibration/ folder" if not cameras else "no camera image near any keyframe under sensors/cameras/"
+        logger.warning("AV2 log %s: %s; importing it LiDAR-only (its keyframes get class-agnostic LiDAR-only labels)",
+                       log_dir.name, why)
     keyframes = [KeyframeSource(token=f"{log_dir.name}:{t}", lidar_timestamp_ns=t, camera_timestamps_ns=camera_times[t],
                                 boxes=boxes.get(t)) for t in kf_times]
     map_file = _av2_map.find_map_file(log_dir)

@@ -21,6 +21,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from cm3d_pipeline.boxes import boxes_table, empty_boxes
+from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.geometry import wrap_angle, yaw_of_transform
 from cm3d_pipeline.labeling.config import BevConfig
 
@@ -206,7 +207,7 @@ def bev_boxes(points_lidar: NDArray, T_global_from_lidar: NDArray, config: BevCo
     T = np.asarray(T_global_from_lidar, dtype=np.float64)
     centre = np.stack([rect[:, 0], rect[:, 1], bottom + height / 2], 1) @ T[:3, :3].T + T[:3, 3]
     yaw = np.asarray(wrap_angle(rect[:, 4] + yaw_of_transform(T)))
-    boxes = boxes_table({"scene": scene, "frame": frame, "timestamp": timestamp_ns, "class": "object", "score": scores,
+    boxes = boxes_table({"scene": scene, "frame": frame, "timestamp": timestamp_ns, "class": AGNOSTIC_CLASS, "score": scores,
                          "x": centre[:, 0], "y": centre[:, 1], "z": centre[:, 2], "length": rect[:, 2], "width": rect[:, 3],
                          "height": height, "yaw": yaw, "source": backend, "heading_source": "bev_rectangle"})
     return BevResult(boxes, backend, len(groups))

@@ -197,6 +197,9 @@ class FusionConfig:
         unmatched_lidar_class: class given to kept unmatched LiDAR-only boxes.
         use_calibration: calibrate the LiDAR-only scores with the `fusion_calibration` asset when
             it is materialized (a dependency of fused_pseudo_labels, so a refit marks it stale).
+        label_lidar_only_frames: a keyframe without any camera image (a LiDAR-only log, or an
+            image gap) gets its LiDAR-only boxes as labels, class-agnostic ("object"), with
+            calibrated scores; False leaves such frames without labels.
     """
 
     enabled: bool = True
@@ -204,6 +207,7 @@ class FusionConfig:
     keep_unmatched_lidar: bool = False
     unmatched_lidar_class: str = "car"
     use_calibration: bool = True
+    label_lidar_only_frames: bool = True
 
     def __post_init__(self) -> None:
         _require(0 < self.match_iou <= 1, "fusion.match_iou", self.match_iou, "must be in (0, 1]")

@@ -5,7 +5,8 @@ are first mapped to CM3D's scale by a `ScoreCalibration` fitted on a held-out la
 (never the evaluation labels) and stored as a versioned JSON artifact. For a matched pair the
 geometry (centre, size, heading) comes from the more confident box after calibration; class,
 score and attribute stay CM3D's. Unmatched CM3D boxes are kept unchanged; unmatched LiDAR-only
-boxes are dropped unless the config keeps them.
+boxes are dropped unless the config keeps them. A frame without camera images has no CM3D boxes
+to fuse: `lidar_only_labels` makes its LiDAR-only boxes its labels (class-agnostic "object").
 """
 
 from __future__ import annotations
@@ -188,3 +189,16 @@ def fuse_boxes(cm3d: pa.Table, lidar: pa.Table, calibration: ScoreCalibration, c
     stats = {"cm3d": cm3d.num_rows, "lidar": lidar.num_rows, "matched": int(len(pairs)), "geometry_from_lidar": int(len(take)),
              "lidar_unmatched": int(len(unmatched)), "lidar_kept": int(len(unmatched)) if config.keep_unmatched_lidar else 0}
     return FusionResult(out, stats)
+
+
+def lidar_only_labels(lidar: pa.Table, calibration: ScoreCalibration) -> FusionResult:
+    """The labels of a frame without camera images: its LiDAR-only boxes (class "object"), scores calibrated.
+
+    Nothing names their class, so they are scored by the class-agnostic protocol only
+    (`cm3d export --class-agnostic`, `cm3d eval --protocol class-agnostic`).
+    """
+    out = lidar
+    if lidar.num_rows:
+        scores = calibration.apply(lidar.column("score").to_numpy())
+        out = lidar.set_column(lidar.schema.get_field_index("score"), "score", pa.array(scores, lidar.schema.field("score").type))
+    return FusionResult(out, {"lidar": lidar.num_rows, "lidar_only_frames": 1, "lidar_only_boxes": lidar.num_rows})

@@ -90,7 +90,7 @@ class SceneLog:
     def _read_summary(self) -> None:
         self._file.seek(0)
         try:
-            self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
+            self._reader = make_reader(self._file, validate_crcs=True, decoder_factories=[DecoderFactory()])
             self._summary = self._reader.get_summary()
             metadata = {rec.name: dict(rec.metadata) for rec in self._reader.iter_metadata()}
         except Exception as exc:  # the mcap library raises several unrelated types here

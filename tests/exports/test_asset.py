@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import dagster as dg
@@ -59,7 +60,10 @@ def test_scene_export_writes_both_formats(pipeline: tuple, tmp_path: Path) -> No
     value = result.output_for_node("scene_export")[SCENE]
     fused = _stored_boxes(tmp_path / "labels")
     assert value == {"foxglove": str(out / f"{SCENE}_pseudo_labels.mcap"), "results_json": str(out / f"{SCENE}_results.json"),
+                     "agnostic_results_json": str(out / f"{SCENE}_results_class_agnostic.json"),
                      "gt_json": str(out / f"{SCENE}_gt.json"), "boxes": fused.num_rows}
+    agnostic = json.loads(Path(value["agnostic_results_json"]).read_text())
+    assert agnostic["meta"]["class_agnostic"] and {b["detection_name"] for r in agnostic["results"].values() for b in r} == {"object"}
     assert fused.num_rows > 0
     assert read_pseudo_labels(value["foxglove"]).column("x").to_pylist() == fused.column("x").to_pylist()
     metadata = result.asset_materializations_for_node("scene_export")[0].metadata

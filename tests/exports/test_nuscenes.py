@@ -87,9 +87,19 @@ def test_manifest_without_ego_positions_is_refused(tiny_log: Path, tmp_path: Pat
         export_nuscenes(empty_boxes(), manifest, tmp_path)
 
 
-def test_classes_outside_the_ten_are_refused(tiny_log: Path, tmp_path: Path) -> None:
+def test_unknown_classes_are_refused_and_class_agnostic_boxes_go_to_their_own_file(tiny_log: Path, tmp_path: Path) -> None:
     gt = log_ground_truth(tiny_log)
-    lidar_only = gt.set_column(gt.schema.get_field_index("class"), "class", pa.array(["object"] * gt.num_rows))
-    with pytest.raises(ExportError, match="row 0 has class 'object'; nuScenes results hold only the 10"):
-        export_nuscenes(lidar_only, _manifest(tiny_log), tmp_path)
+    manifest = _manifest(tiny_log)
+    unknown = gt.set_column(gt.schema.get_field_index("class"), "class", pa.array(["tram"] * gt.num_rows))
+    with pytest.raises(ExportError, match="row 0 has class 'tram'; nuScenes results hold only the 10"):
+        export_nuscenes(unknown, manifest, tmp_path)
     assert list(tmp_path.iterdir()) == []
+    names = ["object"] + gt.column("class").to_pylist()[1:]  # one LiDAR-only box among classified ones
+    mixed = gt.set_column(gt.schema.get_field_index("class"), "class", pa.array(names))
+    per_class = export_nuscenes(mixed, manifest, tmp_path)
+    assert (per_class.num_boxes, per_class.num_left_out) == (gt.num_rows - 1, 1)
+    agnostic = export_nuscenes(mixed, manifest, tmp_path, class_agnostic=True)
+    assert agnostic.results_json.name == "tiny-0000_results_class_agnostic.json" and agnostic.num_left_out == 0
+    doc = json.loads(agnostic.results_json.read_text())
+    assert [b["detection_name"] for r in doc["results"].values() for b in r] == ["object"] * gt.num_rows
+    assert doc["meta"]["class_agnostic"] and not json.loads(per_class.results_json.read_text())["meta"]["class_agnostic"]

@@ -163,6 +163,20 @@ def test_missing_pose_table_fails_without_output(log_dir: Path, tmp_path: Path) 
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_log_without_calibration_imports_lidar_only_with_one_warning(log_dir: Path, tmp_path: Path,
+                                                                     caplog: pytest.LogCaptureFixture) -> None:
+    fake = _link_log(log_dir, tmp_path / LOG_ID, skip=("calibration",))
+    with caplog.at_level("WARNING"):
+        (result,) = import_av2(fake, tmp_path / "out")
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "no calibration/ folder" in warnings[0] and "LiDAR-only" in warnings[0], warnings
+    assert (result.keyframes, result.sweeps, result.images, result.boxes) == (2, 2, 0, 146)
+    with SceneLog(result.path) as log:
+        assert log.info.cameras == () and log.cameras == {} and log.info.has_annotations and log.info.has_map
+        frame = log.keyframe(1)
+        assert frame.images == {} and len(frame.sweep.points) > 10_000 and frame.annotations.num_rows > 0
+
+
 def test_log_without_annotations_gets_unannotated_keyframes(log_dir: Path, tmp_path: Path) -> None:
     fake = _link_log(log_dir, tmp_path / LOG_ID, skip=("annotations.feather",))
     (result,) = import_av2(fake, tmp_path / "out")

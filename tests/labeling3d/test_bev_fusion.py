@@ -10,7 +10,7 @@ from cm3d_pipeline.boxes import boxes_table, empty_boxes
 from cm3d_pipeline.geometry import make_transform, yaw_to_quat
 from cm3d_pipeline.labeling.bev import bev_boxes, component_masks, render_bev
 from cm3d_pipeline.labeling.config import BevConfig, FusionConfig, LabelingConfigError
-from cm3d_pipeline.labeling.fusion import (CalibrationError, ScoreCalibration, fit_calibration, fuse_boxes,
+from cm3d_pipeline.labeling.fusion import (CalibrationError, ScoreCalibration, fit_calibration, fuse_boxes, lidar_only_labels,
                                            load_calibration, match_bev, save_calibration, true_positive_labels)
 
 
@@ -112,6 +112,17 @@ def test_calibration_scales_scores_and_decides_the_winner() -> None:
     damped = ScoreCalibration("linear", 0.5)
     np.testing.assert_allclose(damped.apply(np.array([0.7])), [0.35])
     assert fuse_boxes(cm3d, lidar, damped, FusionConfig()).stats["geometry_from_lidar"] == 0
+
+
+def test_a_frame_without_images_gets_its_lidar_only_boxes_with_calibrated_scores() -> None:
+    lidar = boxes_table({"scene": "s", "frame": 0, "timestamp": 0, "class": "object", "score": np.array([0.3, 0.8]),
+                         "x": np.array([5.0, 9.0]), "y": 0.0, "z": 0.8, "length": 4.0, "width": 1.8, "height": 1.5, "yaw": 0.3})
+    result = lidar_only_labels(lidar, ScoreCalibration("linear", 0.5))
+    assert result.boxes.column("class").to_pylist() == ["object", "object"]
+    np.testing.assert_allclose(result.boxes.column("score").to_numpy(), [0.15, 0.4])
+    np.testing.assert_allclose(result.boxes.column("x").to_numpy(), [5.0, 9.0])
+    assert result.stats == {"lidar": 2, "lidar_only_frames": 1, "lidar_only_boxes": 2}
+    assert lidar_only_labels(empty_boxes(), ScoreCalibration()).boxes.num_rows == 0
 
 
 def test_calibration_fit_and_versioned_artifact(tmp_path) -> None:

@@ -105,10 +105,16 @@ def test_discovery_sensor_registers_new_and_changed_logs(logs: Path, instance: d
 
 
 def test_discovery_sensor_skips_a_corrupt_log_but_registers_the_rest(logs: Path, instance: dg.DagsterInstance) -> None:
-    (logs / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100)
-    result = _tick(d.defs.get_sensor_def("scene_log_sensor"), instance, None, logs)
+    (logs / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100 + b"\x89MCAP0\r\n")  # whole, but garbage
+    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    result = _tick(sensor, instance, None, logs)
     assert sorted(r.partition_key for r in result.run_requests) == ["tiny-a", "tiny-b"]
     assert "broken" not in instance.get_dynamic_partitions(SCENES.name)
+    (report,) = result.asset_events  # on the scene_manifest page: which file, why
+    assert report.asset_key == dg.AssetKey("scene_manifest") and report.partition == "broken"
+    assert report.metadata["status"].value == "rejected" and "broken.mcap" in report.metadata["log"].value
+    assert "MCAP" in report.metadata["problem"].value
+    assert not _tick(sensor, instance, result.cursor, logs).asset_events  # reported once
 
 
 def test_a_badly_named_log_is_reported_once_and_the_others_are_registered(logs: Path, instance: dg.DagsterInstance,
@@ -123,6 +129,8 @@ def test_a_badly_named_log_is_reported_once_and_the_others_are_registered(logs: 
     assert instance.get_dynamic_partitions(SCENES.name) == ["tiny-a", "tiny-b"]
     reports = [line for line in capsys.readouterr().err.splitlines() if "drive 01.mcap" in line]
     assert len(reports) == 1 and "ERROR" in reports[0] and "a scene name is" in reports[0] and "rename the file" in reports[0]
+    (report,) = first.asset_events
+    assert report.partition is None and report.metadata["status"].value == "badly named"
     again = _tick(sensor, instance, first.cursor, logs)  # the next tick: nothing new, nothing reported again
     assert not again.run_requests and "drive 01" not in capsys.readouterr().err
     (logs / "drive 01.mcap").rename(logs / "drive-01.mcap")  # renamed: registered, and no longer reported
@@ -139,13 +147,17 @@ def test_a_log_still_being_copied_is_reported_once_and_registered_when_whole(log
     sensor = d.defs.get_sensor_def("scene_log_sensor")
     capsys.readouterr()
     cursor = None
+    first_events: list = []
     for fraction in (0.4, 0.8):  # two ticks while the copy grows
         target.write_bytes(data[: int(len(data) * fraction)])
         result = _tick(sensor, instance, cursor, logs)
         cursor = result.cursor
+        first_events += result.asset_events
         assert "growing" not in [r.partition_key for r in result.run_requests]
     waits = [line for line in capsys.readouterr().err.splitlines() if "growing.mcap" in line]
     assert len(waits) == 1 and "WARNING" in waits[0] and "waiting for" in waits[0] and "registered once complete" in waits[0]
+    reports = [e for e in first_events if e.partition == "growing"]
+    assert len(reports) == 1 and reports[0].metadata["status"].value == "waiting"
     assert "growing" not in instance.get_dynamic_partitions(SCENES.name)
     target.write_bytes(data)  # the copy finished
     done = _tick(sensor, instance, cursor, logs)
