@@ -32,6 +32,26 @@ PointReader = Callable[[Path], tuple[NDArray, NDArray | None]]
 """Reads one sweep file: (N, 4) float32 x, y, z, intensity in the LiDAR frame, and (N,) ring or None."""
 
 
+MAX_POINT_RANGE_M = 1000.0  # no automotive LiDAR returns beyond this: larger values mean a mis-read layout
+
+
+def check_plausible_points(points: NDArray, path: Path, hint: str) -> None:
+    """Refuse points (N, 4: x, y, z, intensity) that no LiDAR gives: non-finite, beyond
+    MAX_POINT_RANGE_M, or negative intensity, which is what reading another layout gives.
+
+    Raises:
+        DatasetError: naming the file, the first bad point, and `hint` (what to check).
+    """
+    bad = ~np.isfinite(points).all(axis=1)
+    bad |= np.linalg.norm(np.nan_to_num(points[:, :3]), axis=1) > MAX_POINT_RANGE_M
+    bad |= np.nan_to_num(points[:, 3]) < 0
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DatasetError(path, f"{int(bad.sum())} of {len(points)} points are implausible (first: point {i} = "
+                                 f"{np.round(points[i], 2).tolist()}: non-finite, beyond {MAX_POINT_RANGE_M:g} m or negative "
+                                 f"intensity); {hint}")
+
+
 @dataclass(frozen=True)
 class SweepSource:
     """One LiDAR sweep to import: its file and the ego pose (4, 4) at its own timestamp."""

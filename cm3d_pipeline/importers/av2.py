@@ -23,6 +23,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 from numpy.typing import NDArray
 
 from cm3d_pipeline.errors import DatasetError
@@ -30,7 +31,7 @@ from cm3d_pipeline.geometry import make_transform
 from cm3d_pipeline.importers import _av2_annotations, _av2_map
 from cm3d_pipeline.importers._av2_annotations import read_feather
 from cm3d_pipeline.importers._common import (
-    ImageSource, ImportResult, KeyframeSource, ScenePlan, SweepSource, check_outputs, write_scene,
+    ImageSource, ImportResult, KeyframeSource, ScenePlan, SweepSource, check_outputs, check_plausible_points, write_scene,
 )
 from cm3d_pipeline.importers._poses import PoseTable
 from cm3d_pipeline.sensors.records import CameraInfo
@@ -87,10 +88,23 @@ def _is_log(path: Path) -> bool:
     return (path / "sensors" / "lidar").is_dir() or (path / POSES_FILE).is_file()
 
 
+SWEEP_COLUMNS = ("x", "y", "z", "intensity", "laser_number")
+
+
 def read_sweep(path: Path) -> tuple[NDArray, NDArray]:
-    """An AV2 sweep feather -> points (N, 4) float32 x, y, z, intensity (ego frame), ring (N,)."""
-    table = read_feather(path, ("x", "y", "z", "intensity", "laser_number"))
+    """An AV2 sweep feather -> points (N, 4) float32 x, y, z, intensity (ego frame), ring (N,).
+
+    Columns are read by the names and types the file's schema declares (any order, any numeric
+    type: AV2 writes float16 x, y, z and uint8 intensity); the points read back must be plausible.
+    """
+    table = read_feather(path, SWEEP_COLUMNS)
+    schema = table.schema
+    wrong = [f"{c} ({schema.field(c).type})" for c in SWEEP_COLUMNS
+             if not (pa.types.is_floating(schema.field(c).type) or pa.types.is_integer(schema.field(c).type))]
+    if wrong:
+        raise DatasetError(path, f"columns {', '.join(wrong)} are not numeric (an Argoverse 2 sweep holds numbers)")
     points = np.stack([table.column(c).to_numpy().astype(np.float32) for c in ("x", "y", "z", "intensity")], 1)
+    check_plausible_points(points, path, "the columns hold other quantities than AV2's x, y, z (m) and intensity")
     return points, table.column("laser_number").to_numpy().astype(np.float32)
 
 

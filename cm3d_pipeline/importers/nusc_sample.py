@@ -36,7 +36,7 @@ from cm3d_pipeline.errors import DatasetError
 from cm3d_pipeline.geometry import transform_points
 from cm3d_pipeline.importers._common import (
     ImageSource, ImportResult, KeyframeSource, ScenePlan, SweepSource, as_rigid, attributes_from_motion,
-    check_outputs, lift_horizontal, load_data_json, require_file, safe_scene_name, seconds_to_ns, write_scene,
+    check_outputs, check_plausible_points, lift_horizontal, load_data_json, require_file, safe_scene_name, seconds_to_ns, write_scene,
 )
 from cm3d_pipeline.sensors.records import CameraInfo
 
@@ -79,12 +79,11 @@ def import_nusc_sample(src: str | Path, out_dir: str | Path, *, scene_name: str 
     return results
 
 
-MAX_POINT_RANGE_M = 1000.0  # no automotive LiDAR returns beyond this: larger values mean a mis-read layout
 
-
-def read_pcd_bin(path: Path, num_features: int = 5) -> tuple[NDArray, NDArray | None]:
+def read_pcd_bin(path: Path, num_features: int = 5, *, declared: str = "") -> tuple[NDArray, NDArray | None]:
     """A LIDAR_TOP .pcd.bin of `num_features` float32 per point (x, y, z, intensity[, ring, ...], as the
     pickle's `num_pts_feats` declares; nuScenes: 5) -> points (N, 4), ring (N,) or None when 4 features.
+    `declared` says in errors who declared the layout (default: the pickle's num_pts_feats).
 
     Raises:
         DatasetError: unreadable; the size is not a whole number of such points; or the points read
@@ -95,19 +94,12 @@ def read_pcd_bin(path: Path, num_features: int = 5) -> tuple[NDArray, NDArray | 
         raw = np.fromfile(path, dtype=np.float32)
     except OSError as exc:
         raise DatasetError(path, f"cannot read ({exc.strerror})") from exc
-    declared = f"the pickle declares num_pts_feats {num_features}"
+    declared = declared or f"the pickle declares num_pts_feats {num_features}"
     if raw.size % num_features:
         raise DatasetError(path, f"{raw.size * 4} bytes is not a whole number of {num_features}-float32 points ({declared})")
     raw = raw.reshape(-1, num_features)
     points = np.ascontiguousarray(raw[:, :4])
-    bad = ~np.isfinite(points).all(axis=1)
-    bad |= np.linalg.norm(np.nan_to_num(points[:, :3]), axis=1) > MAX_POINT_RANGE_M
-    bad |= np.nan_to_num(points[:, 3]) < 0
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise DatasetError(path, f"{int(bad.sum())} of {len(points)} points are implausible (first: point {i} = "
-                                 f"{np.round(points[i], 2).tolist()}: non-finite, beyond {MAX_POINT_RANGE_M:g} m or negative "
-                                 f"intensity); is the file really {num_features} float32 per point ({declared})?")
+    check_plausible_points(points, path, f"is the file really {num_features} float32 per point ({declared})?")
     ring = np.ascontiguousarray(raw[:, 4]) if num_features >= 5 else None
     return points, ring
 

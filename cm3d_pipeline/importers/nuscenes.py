@@ -1,7 +1,8 @@
 """Importer for a nuScenes dataroot, read with the official nuscenes-devkit: one log per scene.
 
 - Keyframes are the samples (2 Hz); every LIDAR_TOP sweep of the scene is kept (20 Hz), each
-  with the ego pose at its own timestamp, for multi-sweep accumulation.
+  with the ego pose at its own timestamp, for multi-sweep accumulation. A sweep must declare
+  fileformat "pcd" (5 float32 per point); its size and read-back points are checked against that.
 - Images: the keyframe image of each camera, with the ego pose at the image's timestamp.
 - Ground truth: sample_annotation boxes (global frame), classes by the devkit's
   `category_to_detection_name` (other categories are dropped and counted), `num_lidar_pts`,
@@ -36,6 +37,7 @@ logger = logging.getLogger(__name__)
 
 DATASET = "nuscenes"
 LIDAR = "LIDAR_TOP"
+LIDAR_FORMAT = "pcd"  # sample_data.fileformat of LIDAR_TOP: .pcd.bin, x y z intensity ring as float32
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
           "log", "scene", "sample", "sample_data", "sample_annotation", "map")
 
@@ -67,7 +69,7 @@ def import_nuscenes(dataroot: str | Path, out_dir: str | Path, *, version: str =
     for i, scene in enumerate(records):
         logger.info("nuScenes scene %d/%d: %s", i + 1, len(records), scene["name"])
         plan = plan_scene(nusc, scene, maps, map_margin_m=map_margin_m)
-        results.append(write_scene(plan, out_dir, read_pcd_bin, overwrite=overwrite))
+        results.append(write_scene(plan, out_dir, _read_sweep, overwrite=overwrite))
     return results
 
 
@@ -175,6 +177,10 @@ def _cameras(nusc: Any, sample: dict) -> dict[str, CameraInfo]:
     return dict(sorted(cameras.items()))
 
 
+def _read_sweep(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    return read_pcd_bin(path, 5, declared=f"sample_data declares fileformat {LIDAR_FORMAT!r}: 5 float32 per point")
+
+
 def _sweeps(nusc: Any, scene: dict, first_sample: dict, table_root: Path) -> list[SweepSource]:
     """Every LIDAR_TOP sample_data of the scene (keyframes and sweeps), in time order."""
     sd = nusc.get("sample_data", first_sample["data"][LIDAR])
@@ -183,6 +189,9 @@ def _sweeps(nusc: Any, scene: dict, first_sample: dict, table_root: Path) -> lis
     sweeps, calib = [], sd["calibrated_sensor_token"]
     while True:
         if nusc.get("sample", sd["sample_token"])["scene_token"] == scene["token"]:
+            if sd.get("fileformat") != LIDAR_FORMAT:
+                raise DatasetError(table_root / "sample_data.json", f"{LIDAR} sample_data {sd['token']} declares fileformat "
+                                   f"{sd.get('fileformat')!r}; only {LIDAR_FORMAT!r} (.pcd.bin, 5 float32 per point) is read")
             if sd["calibrated_sensor_token"] != calib:
                 logger.warning("scene %s: %s calibration changes at %d us; the first is used",
                                scene["name"], LIDAR, sd["timestamp"])

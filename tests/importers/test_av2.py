@@ -177,6 +177,33 @@ def test_log_without_calibration_imports_lidar_only_with_one_warning(log_dir: Pa
         assert frame.images == {} and len(frame.sweep.points) > 10_000 and frame.annotations.num_rows > 0
 
 
+def test_a_sweep_in_another_declared_layout_reads_the_same_points_and_a_wrong_one_is_refused(log_dir: Path,
+                                                                                             tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    (original,) = import_av2(log_dir, tmp_path / "original")
+    fake = _link_log(log_dir, tmp_path / "relaid" / LOG_ID, skip=("sensors",))
+    (fake / "sensors" / "lidar").mkdir(parents=True)
+    for path in sorted((log_dir / "sensors" / "lidar").iterdir()):
+        table = feather.read_table(path)  # float32 columns in reverse order, plus a column AV2 does not have
+        relaid = pa.table({name: table.column(name).cast(pa.float32()) if name in ("x", "y", "z") else table.column(name)
+                           for name in reversed(table.column_names)}).append_column("extra", pa.array(np.zeros(table.num_rows)))
+        feather.write_feather(relaid, fake / "sensors" / "lidar" / path.name)
+    (relaid_result,) = import_av2(fake, tmp_path / "relaid_out")
+    with SceneLog(original.path) as a, SceneLog(relaid_result.path) as b:
+        np.testing.assert_array_equal(a.keyframe(1).sweep.points, b.keyframe(1).sweep.points)
+    sweep = sorted((fake / "sensors" / "lidar").iterdir())[0]
+    table = feather.read_table(sweep)
+    as_millimetres = table.set_column(table.schema.get_field_index("x"), "x", pa.compute.multiply(table.column("x"), 1000.0))
+    feather.write_feather(as_millimetres, sweep)
+    with pytest.raises(DatasetError, match=rf"{sweep.name}: .* points are implausible"):
+        import_av2(fake, tmp_path / "mm_out")
+    feather.write_feather(table.set_column(table.schema.get_field_index("z"), "z", pa.array(["1.0"] * table.num_rows)), sweep)
+    with pytest.raises(DatasetError, match=rf"{sweep.name}: columns z \(string\) are not numeric"):
+        import_av2(fake, tmp_path / "str_out")
+    assert not (tmp_path / "mm_out").exists() or not any((tmp_path / "mm_out").iterdir())
+
+
 def test_log_without_annotations_gets_unannotated_keyframes(log_dir: Path, tmp_path: Path) -> None:
     fake = _link_log(log_dir, tmp_path / LOG_ID, skip=("annotations.feather",))
     (result,) = import_av2(fake, tmp_path / "out")

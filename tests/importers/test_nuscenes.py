@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -118,6 +119,25 @@ def test_missing_table_or_lidar_file_fails_without_output(tmp_path: Path) -> Non
         import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
     with pytest.raises(DatasetError, match="no such nuScenes table folder"):
         import_nuscenes(tiny.dataroot, out, version="v1.0-trainval")
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_sweep_in_another_layout_than_declared_is_refused_not_misread(tmp_path: Path) -> None:
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
+    out = tmp_path / "out"
+    lidar = tiny.lidar_files[3]
+    points = np.fromfile(lidar, dtype=np.float32).reshape(-1, 5)
+    points[: len(points) // 5 * 5, :4].tofile(lidar)  # x y z intensity only, a point count that is a multiple of 5
+    with pytest.raises(DatasetError, match=rf"{lidar.name}: .* points are implausible .*fileformat 'pcd': 5 float32 per point"):
+        import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
+    table = tiny.dataroot / tn.VERSION / "sample_data.json"
+    rows = json.loads(table.read_text())
+    for row in rows:
+        if row["filename"].endswith(".pcd.bin"):
+            row["fileformat"] = "bin4"
+    table.write_text(json.dumps(rows))
+    with pytest.raises(DatasetError, match=r"sample_data\.json: LIDAR_TOP sample_data .* declares fileformat 'bin4'"):
+        import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
     assert not out.exists() or not any(out.iterdir())
 
 
