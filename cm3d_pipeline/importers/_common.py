@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from cm3d_pipeline.errors import Cm3dError, DatasetError
 from cm3d_pipeline.geometry import make_transform, matrix_to_quat
+from cm3d_pipeline.paths import MAX_NAME, SCENE_NAME_RULE, valid_scene_name
 from cm3d_pipeline.sensors.records import CameraInfo, Lane
 
 logger = logging.getLogger(__name__)
@@ -144,25 +145,23 @@ def check_outputs(out_dir: Path, scene_names: Iterable[str], overwrite: bool) ->
             raise Cm3dError(f"{path}: a sensor log already exists (pass --overwrite to replace it)")
 
 
-_SCENE_NAME = re.compile(r"[A-Za-z0-9_.-]+")
-
-
 def log_path(out_dir: Path, scene_name: str) -> Path:
     """Where the log of a scene goes: OUT/<scene_name>.mcap.
 
     Raises:
-        Cm3dError: the name is not a valid partition key (letters, digits, _, -, . and not
-            starting with a dot; docs/sensor-log-format.md).
+        Cm3dError: the name is not a valid scene name (`paths.SCENE_NAME_RULE`), which the
+            discovery sensor would skip.
     """
-    if not _SCENE_NAME.fullmatch(scene_name) or scene_name.startswith("."):
-        raise Cm3dError(f"scene name {scene_name!r} is not valid: use letters, digits, '_', '-' and '.'")
+    if not valid_scene_name(scene_name):
+        raise Cm3dError(f"scene name {scene_name[:MAX_NAME + 8]!r}{'...' if len(scene_name) > MAX_NAME + 8 else ''} "
+                        f"is not valid: {SCENE_NAME_RULE}")
     return Path(out_dir) / f"{scene_name}.mcap"
 
 
 def safe_scene_name(text: str) -> str:
     """A scene name derived from a file or token, with characters a partition key cannot hold
-    replaced by '_' (e.g. the '+' of nuScenes log names)."""
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", text).lstrip(".")
+    replaced by '_' (e.g. the '+' of nuScenes log names), cut to `paths.MAX_NAME`."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", text).lstrip("._-")[:MAX_NAME]
     return name or "scene"
 
 

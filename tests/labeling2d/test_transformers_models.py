@@ -97,6 +97,23 @@ def test_sam_masks(weights: dict[str, Path]) -> None:
     assert sam.segment(image, np.zeros((0, 4))).shape == (0, 90, 160)
 
 
+def test_a_model_folder_that_ships_code_is_loaded_as_data_and_its_code_never_runs(weights: dict[str, Path],
+                                                                                   tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    hostile = Path(shutil.copytree(weights["sam"], tmp_path / "sam_with_code"))
+    marker = tmp_path / "code_ran"
+    (hostile / "modeling_evil.py").write_text(f"open({str(marker)!r}, 'w').write('ran')\n")
+    config = json.loads((hostile / "config.json").read_text())
+    config["auto_map"] = {"AutoModel": "modeling_evil.EvilModel", "AutoConfig": "modeling_evil.EvilConfig"}
+    (hostile / "config.json").write_text(json.dumps(config))
+    sam = SamSegmenter(str(hostile))
+    image = np.zeros((90, 160, 3), np.uint8)
+    assert sam.segment(image, np.array([[10, 10, 60, 50]], float)).shape == (1, 90, 160)
+    assert not marker.exists()
+
+
 def test_missing_and_incomplete_weights(weights: dict[str, Path], tmp_path: Path) -> None:
     with pytest.raises(ModelWeightsError, match=r"grounding-dino backend: weights directory .*nope does not exist"):
         GroundingDinoDetector(str(tmp_path / "nope"))

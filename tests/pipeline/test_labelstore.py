@@ -61,6 +61,26 @@ def test_scene_and_frame_names_never_build_a_path_outside_the_store(tmp_path: Pa
     assert not any(p.is_file() for p in tmp_path.rglob("*"))
 
 
+@pytest.mark.parametrize("name", ["..", "../../etc", "a/b", "a|b", "/abs", "x" * 200])
+def test_every_command_that_takes_a_scene_name_refuses_a_bad_one_in_one_line(name: str, tmp_path: Path, capsys,
+                                                                              nusc_sample_dir: Path) -> None:
+    from cm3d_pipeline import cli
+
+    from tests.tiny_logs import write_tiny_log
+
+    log = write_tiny_log(tmp_path / "logs" / "ok.mcap", scene="ok")
+    commands = [
+        ["import", "nusc-sample", str(nusc_sample_dir), "--out", str(tmp_path / "logs"), "--scene-name", name],
+        ["label", "--logs", str(tmp_path / "logs"), "--labels", str(tmp_path / "labels"), "--scenes", name],
+        ["export", "--format", "nuscenes", "--labels", str(tmp_path / "labels"), "--out", str(tmp_path / "out"), "--scenes", name],
+    ]
+    for args in commands:
+        code = cli.main(args)
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and "error" in err, (args[0], err)
+    assert [p for p in tmp_path.rglob("*") if p.is_file()] == [log]  # nothing written, anywhere
+
+
 def test_cli_commands_refuse_bad_scene_names_in_one_line(tmp_path: Path, capsys) -> None:
     from cm3d_pipeline import cli
 

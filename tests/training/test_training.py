@@ -70,6 +70,25 @@ def test_one_batch_overfit_recovers_the_boxes(train_root: Path) -> None:
     assert len(gt) >= 10 and np.mean(found) >= 0.9
 
 
+class _RunsCode:
+    """A pickle payload that would create a file when unpickled without weights_only."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_a_checkpoint_that_carries_code_is_refused_without_running_it(tmp_path: Path) -> None:
+    marker = tmp_path / "code_ran"
+    hostile = tmp_path / "checkpoint.pt"
+    torch.save({"format": "cm3d.detector", "model": {}, "payload": _RunsCode(marker)}, hostile)
+    with pytest.raises(CheckpointError, match=r"checkpoint\.pt.*cannot be read"):
+        read_checkpoint(hostile)
+    assert not marker.exists()
+
+
 def test_checkpoint_loads_weights_only_and_initialises_another_head(train_root: Path, tmp_path: Path) -> None:
     config = tiny(**SMALL, **{"optim.epochs": 1})
     data = build_training_set(train_root / "logs", train_root / "labels", "ground_truth_boxes", config)

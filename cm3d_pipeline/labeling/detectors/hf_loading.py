@@ -77,5 +77,6 @@ def resolve_weights(backend: str, weights: str, extra_files: tuple[tuple[str, ..
 
 
 def load_pretrained(cls: Any, source: str, local_only: bool, device: str) -> Any:
-    """`cls.from_pretrained(source)` in eval mode on `device`."""
+    """`cls.from_pretrained(source)` in eval mode on `device`. `cls` is a concrete transformers class,
+    never an Auto class: code a model folder ships (config `auto_map`) is never imported or run."""
     return cls.from_pretrained(source, local_files_only=local_only).to(device).eval()
