@@ -20,6 +20,7 @@ from foxglove import messages as fm
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from numpy.typing import NDArray
 
+from cm3d_pipeline.atomic import remove_stale_partials, temporary_path
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.geometry import matrix_to_quat, yaw_to_quat
 from cm3d_pipeline.sensors import topics
@@ -90,9 +91,8 @@ class SceneLogWriter:
         if self.path.exists() and not overwrite:
             raise Cm3dError(f"{self.path}: a sensor log already exists (pass overwrite to replace it)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.partial")
-        if self._tmp.exists():
-            self._tmp.unlink()
+        remove_stale_partials(self.path)  # a killed earlier import's leftovers
+        self._tmp = temporary_path(self.path)
         self.scene_name = scene_name
         self.dataset = dataset
         self.description = description

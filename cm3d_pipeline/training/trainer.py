@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from cm3d_pipeline.atomic import atomic_write_json
+from cm3d_pipeline.atomic import atomic_write_json, remove_stale_partials
 from cm3d_pipeline.training.checkpoint import (
     InitReport, checkpoint_config, file_sha256, initialise_from, read_checkpoint, save_checkpoint,
 )
@@ -77,8 +77,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
     out = Path(out_dir)
     ckpt_path = out / CHECKPOINT_NAME
     if proc.is_main and out.is_dir():
-        for stale in out.glob(f".{CHECKPOINT_NAME}.*.partial"):  # left by a killed run's interrupted write
-            stale.unlink(missing_ok=True)
+        remove_stale_partials(ckpt_path)  # left by a killed run's interrupted write
     frames_json = _frames_json(data.frames)
     digest = data.digest()
     resume = None if restart else existing_run(out, config, data, init, replace=replace_other_run)
