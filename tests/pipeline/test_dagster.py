@@ -117,6 +117,25 @@ def test_discovery_sensor_skips_a_corrupt_log_but_registers_the_rest(logs: Path,
     assert not _tick(sensor, instance, result.cursor, logs).asset_events  # reported once
 
 
+def test_an_unreadable_log_is_reported_and_the_others_are_registered(logs: Path, instance: dg.DagsterInstance,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    from cm3d_pipeline.sensors import reader
+
+    real_open = reader.open_for_reading
+
+    def refuse_one(path):  # as a file without read permission, or a failing disk, answers
+        if Path(path).name == "tiny-a.mcap":
+            raise PermissionError(13, "Permission denied")
+        return real_open(path)
+
+    monkeypatch.setattr(reader, "open_for_reading", refuse_one)
+    result = _tick(d.defs.get_sensor_def("scene_log_sensor"), instance, None, logs)
+    assert [r.partition_key for r in result.run_requests] == ["tiny-b"]
+    (report,) = result.asset_events
+    assert report.partition == "tiny-a" and report.metadata["status"].value == "rejected"
+    assert "cannot be read (PermissionError: Permission denied)" in report.metadata["problem"].value
+
+
 def test_a_badly_named_log_is_reported_once_and_the_others_are_registered(logs: Path, instance: dg.DagsterInstance,
                                                                           capsys: pytest.CaptureFixture) -> None:
     import shutil
