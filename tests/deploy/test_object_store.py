@@ -85,7 +85,8 @@ def test_cm3d_label_reads_logs_from_the_bucket_and_writes_labels_there(labeled: 
     keys = _fs().find(f"{BUCKET}/drives/labels")
     assert keys and not [k for k in keys if ".partial" in k or k.rsplit("/", 1)[-1].startswith(".")]
     exports = sorted(k.rsplit("/", 1)[-1] for k in _fs().ls(f"{BUCKET}/drives/exports"))
-    assert exports == sorted(f"{s}{suffix}" for s in SCENES for suffix in ("_gt.json", "_pseudo_labels.mcap", "_results.json"))
+    assert exports == sorted(f"{s}{suffix}" for s in SCENES for suffix in ("_gt.json", "_pseudo_labels.mcap", "_results.json",
+                                                                                      "_results_class_agnostic.json"))
     # The runs are rows in the Postgres instance.
     assert postgres.query(labeled["db"], "SELECT status, count(*) FROM runs GROUP BY status") == [("SUCCESS", 7)]
 
