@@ -61,7 +61,7 @@ def measure(num_frames: int, keyframes: int, width: int, height: int, seed: int)
             generate_scene(root / "logs" / f"bench-{i:04d}.mcap", config, seed=seed + i, name=f"bench-{i:04d}")
         generate_s = time.perf_counter() - start
         models = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backend="box")}
-        with dg.instance_for_test(temp_dir=str(root / "dagster")) as instance:
+        with dg.instance_for_test() as instance:
             start = time.perf_counter()
             results = run_scenes(instance, root / "logs", root / "labels", resources=models, log_level="CRITICAL")
             wall = time.perf_counter() - start

@@ -10,7 +10,7 @@ import pytest
 
 from cm3d_pipeline.labeling.detectors import CameraView, box_iou, camera_views
 from cm3d_pipeline.labeling.detectors.errors import BackendConfigError
-from cm3d_pipeline.labeling.detectors.oracle import OracleDetector, projected_gt_boxes
+from cm3d_pipeline.labeling.detectors.oracle import OracleDetector, instance_boxes, projected_gt_boxes
 from cm3d_pipeline.sensors import SceneLog
 
 
@@ -65,3 +65,18 @@ def test_synthetic_instance_images_give_tight_visible_boxes(tmp_path: Path) -> N
                 assert (box[:2] >= outer[:2] - 2).all() and (box[2:] <= outer[2:] + 2).all()
         total += len(dets)
     assert total > 10
+
+
+def test_instance_boxes_in_one_pass_equal_one_pass_per_instance() -> None:
+    rng = np.random.default_rng(0)
+    ids = np.zeros((180, 320), np.uint16)
+    for k in range(1, 40):  # overlapping rectangles, later ones on top, some hidden entirely
+        y, x = rng.integers(0, 170), rng.integers(0, 310)
+        ids[y:y + rng.integers(1, 30), x:x + rng.integers(1, 30)] = k
+    ids[rng.random(ids.shape) < 0.002] = 7  # one instance scattered over the image
+    table = instance_boxes(ids)
+    assert set(table) == set(np.unique(ids).tolist()) - {0}
+    for k, (box, count) in table.items():
+        ys, xs = np.nonzero(ids == k)
+        assert count == len(xs) and box.tolist() == [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+    assert instance_boxes(np.zeros((4, 4), np.uint16)) == {}

@@ -51,11 +51,12 @@ def projected_gt_boxes(view: CameraView, *, min_side_px: float = 4.0, min_pixels
         return np.zeros((0, 4)), [], []
     a = view.annotations.to_pydict()
     w, h = view.size
+    visible = instance_boxes(view.instance_ids) if view.instance_ids is not None else None
     boxes, classes, tracks = [], [], []
     for i in range(len(a["x"])):
         if a["class"][i] not in CLASS_INDEX or 0 <= a["num_points"][i] < min_lidar_points:
             continue
-        box = _box_from_instance(view, a["track_id"][i], min_pixels) if view.instance_ids is not None else \
+        box = _box_from_instance(visible, a["track_id"][i], min_pixels) if visible is not None else \
             _box_from_corners(view, [a[k][i] for k in ("x", "y", "z", "length", "width", "height", "yaw")])
         if box is None or box[2] - box[0] < min_side_px or box[3] - box[1] < min_side_px:
             continue
@@ -76,14 +77,28 @@ def _box_from_corners(view: CameraView, box7: list[float]) -> NDArray | None:
     return np.clip(np.array([x1, y1, x2, y2]), 0.0, [w, h, w, h])
 
 
-def _box_from_instance(view: CameraView, track_id: str, min_pixels: int) -> NDArray | None:
+def instance_boxes(instance_ids: NDArray) -> dict[int, tuple[NDArray, int]]:
+    """Every instance of an instance image (value > 0): its pixel box [x1, y1, x2 + 1, y2 + 1] and
+    its pixel count, in one pass over the image (not one pass per instance)."""
+    ys, xs = np.nonzero(instance_ids)
+    if not len(xs):
+        return {}
+    values = instance_ids[ys, xs]
+    order = np.argsort(values, kind="stable")
+    values, xs, ys = values[order], xs[order], ys[order]
+    starts = np.flatnonzero(np.r_[True, values[1:] != values[:-1]])
+    counts = np.diff(np.r_[starts, len(values)])
+    lo_x, hi_x = np.minimum.reduceat(xs, starts), np.maximum.reduceat(xs, starts)
+    lo_y, hi_y = np.minimum.reduceat(ys, starts), np.maximum.reduceat(ys, starts)
+    return {int(values[s]): (np.array([lo_x[j], lo_y[j], hi_x[j] + 1, hi_y[j] + 1], dtype=np.float64), int(counts[j]))
+            for j, s in enumerate(starts)}
+
+
+def _box_from_instance(visible: dict[int, tuple[NDArray, int]], track_id: str, min_pixels: int) -> NDArray | None:
     k = _instance_of_track(track_id)
-    if k is None:
+    if k is None or k not in visible or visible[k][1] < max(1, min_pixels):
         return None
-    ys, xs = np.nonzero(view.instance_ids == k)
-    if len(xs) < max(1, min_pixels):
-        return None
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
+    return visible[k][0].copy()
 
 
 class OracleDetector(DetectorBackend):
