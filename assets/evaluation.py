@@ -61,11 +61,10 @@ def pseudo_label_eval(
             out[scene] = {"evaluated": False, "reason": "the log has no ground truth"}
             continue
         pred = scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels)
-        last_report, out[scene] = _evaluate(pred, scene_ground_truth[scene], samples_from_manifest(manifest))
-        out[scene] = {"evaluated": True, **out[scene]}
+        last_report, result = _evaluate(pred, scene_ground_truth[scene], samples_from_manifest(manifest))
+        out[scene] = {"evaluated": True, **result}
     if len(out) == 1 and last_report is not None:
-        context.add_output_metadata({**_report_metadata(last_report),
-                                     "class_agnostic_mAP": float(next(iter(out.values()))["class_agnostic"]["mAP"])})
+        context.add_output_metadata({**_report_metadata(last_report), "class_agnostic_mAP": float(result["class_agnostic"]["mAP"])})
     else:
         context.add_output_metadata({"scenes": len(out), "evaluated": sum(v["evaluated"] for v in out.values())})
     return out
