@@ -35,11 +35,11 @@ def _report_metadata(report: EvaluationReport) -> dict[str, object]:
 def _evaluate(pred: pa.Table, gt: pa.Table, samples: list) -> tuple[EvaluationReport, dict]:
     """The nuScenes report of the classified boxes, and the result dict with the class-agnostic
     metrics of every box (the LiDAR-only "object" labels of camera-less keyframes included)."""
-    report = evaluate_box_tables(classified(pred), gt, samples)
+    with_class = classified(pred)
+    report = evaluate_box_tables(with_class, gt, samples)
     agnostic = evaluate_box_tables(pred, gt, samples, protocol="class-agnostic").to_dict()
-    lidar_only = pred.num_rows - classified(pred).num_rows
     return report, {**report.to_dict(), "class_agnostic": {k: agnostic[k] for k in ("mAP", "NDS", "per_class_AP")},
-                    "class_agnostic_boxes": lidar_only}
+                    "class_agnostic_boxes": pred.num_rows - with_class.num_rows}
 
 
 @dg.asset(

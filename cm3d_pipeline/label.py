@@ -84,12 +84,10 @@ def run(args: argparse.Namespace) -> int:
         metrics = store.read("pseudo_label_eval", result.scene)
         agnostic_only = bool(counts) and set(counts) == {AGNOSTIC_CLASS}
         if metrics.get("evaluated"):
-            if not agnostic_only:
-                line += f"; mAP {metrics['mAP']:.3f} NDS {metrics['NDS']:.3f},"
+            scores = [] if agnostic_only else [f"; mAP {metrics['mAP']:.3f} NDS {metrics['NDS']:.3f}"]
             if "class_agnostic" in metrics:
-                line += f" class-agnostic mAP {metrics['class_agnostic']['mAP']:.3f}"
-            if agnostic_only:
-                line += " (no camera images: LiDAR-only, class-agnostic labels)"
+                scores.append(f" class-agnostic mAP {metrics['class_agnostic']['mAP']:.3f}")
+            line += ",".join(scores) + (" (no camera images: LiDAR-only, class-agnostic labels)" if agnostic_only else "")
         else:
             line += "; no ground truth"
         print(line + f"; {result.seconds:.1f} s")

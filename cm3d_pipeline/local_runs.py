@@ -45,6 +45,16 @@ def quiet_run_config(log_level: str) -> dict[str, Any]:
     return {"loggers": {"console": {"config": {"log_level": log_level}}}}
 
 
+def materialize_selection(instance: dg.DagsterInstance, selection: list, resources: dict[str, object],
+                          **kwargs: Any) -> dg.ExecuteInProcessResult:
+    """One in-process run of `selection` among the code location's assets and checks, as the job of
+    that selection runs it (kwargs: partition_key, tags, run_config)."""
+    from assets.checks import ASSET_CHECKS
+    from cm3d_pipeline import definitions as d
+
+    return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources, **kwargs)
+
+
 def run_scenes(
     instance: dg.DagsterInstance,
     log_dir: str | Path,
@@ -74,7 +84,6 @@ def run_scenes(
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails
         and not `keep_going`; SensorLogError for an unreadable log, likewise.
     """
-    from assets.checks import ASSET_CHECKS
     from assets.partitions import register_scene_partitions, scene_frame_range_tags
     from cm3d_pipeline import definitions as d
 
@@ -101,28 +110,23 @@ def run_scenes(
     rollup_config = {**quiet, "ops": {"scene_export": {"config": {"export_dir": str(exports)}}}}
 
     def materialize(selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:
-        return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=res, **kwargs)
+        return materialize_selection(instance, selection, res, **kwargs)
 
     for scene in counts:
         start = time.perf_counter()
         logger.info("scene %s: %d keyframes", scene, counts[scene])
-        steps = [
-            lambda: materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet),
-            lambda: materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet),
-            lambda: materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config),
-        ]
         run_ids: list[str] = []
+        error = None
         try:
-            for step in steps:
-                run_ids.append(step().run_id)
+            run_ids.append(materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet).run_id)
+            run_ids.append(materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet).run_id)
+            run_ids.append(materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config).run_id)
         except Exception as exc:  # a stage's error, wrapped by Dagster
             if not keep_going:
                 raise
-            logger.error("scene %s: not labeled: %s", scene, failure_message(exc))
-            results.append(SceneRunResult(scene, counts[scene], tuple(run_ids), time.perf_counter() - start,
-                                          error=failure_message(exc)))
-            continue
-        results.append(SceneRunResult(scene, counts[scene], tuple(run_ids), time.perf_counter() - start))
+            error = failure_message(exc)
+            logger.error("scene %s: not labeled: %s", scene, error)
+        results.append(SceneRunResult(scene, counts[scene], tuple(run_ids), time.perf_counter() - start, error=error))
     if not any(r.error for r in results):
         materialize(d.SUMMARY_ASSETS, run_config=quiet)
     return sorted(results, key=lambda r: chosen.index(r.scene))

@@ -61,20 +61,18 @@ class SceneLog:
         self.path = as_path(path)
         if not self.path.is_file():
             raise SensorLogError(self.path, "no such sensor log")
+        self._file = None
         try:
             self._file = open_for_reading(self.path)  # one open: a remote log's blocks are fetched once
-        except OSError as exc:  # permissions, I/O errors, an object store refusing the read
-            raise SensorLogError(self.path, f"cannot be read ({type(exc).__name__}: {exc.strerror or exc})") from exc
-        try:
             self._check_magic()
             self._read_summary()
             self._check_topics()
             self._read_static()
-        except OSError as exc:
-            self._file.close()
-            raise SensorLogError(self.path, f"cannot be read ({type(exc).__name__}: {exc.strerror or exc})") from exc
-        except BaseException:
-            self._file.close()
+        except BaseException as exc:
+            if self._file is not None:
+                self._file.close()
+            if isinstance(exc, OSError):  # permissions, I/O errors, an object store refusing the read
+                raise SensorLogError(self.path, f"cannot be read ({type(exc).__name__}: {exc.strerror or exc})") from exc
             raise
 
     # -- opening and validation ---------------------------------------------------------------

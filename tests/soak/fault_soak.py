@@ -80,15 +80,11 @@ def resources(root: Path) -> dict[str, object]:
 
 
 def materialize(instance: Any, root: Path, selection: list, **kwargs: Any) -> Any:
-    """One run of `selection`, as the job of that selection would run it."""
-    import dagster as dg
+    """One run of `selection` on the soak's resources, as the job of that selection would run it."""
+    from cm3d_pipeline.local_runs import materialize_selection, quiet_run_config
 
-    from assets.checks import ASSET_CHECKS
-    from cm3d_pipeline import definitions as d
-    from cm3d_pipeline.local_runs import quiet_run_config
-
-    return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources(root),
-                          run_config=kwargs.pop("run_config", quiet_run_config("CRITICAL")), **kwargs)
+    return materialize_selection(instance, selection, resources(root),
+                                 run_config=kwargs.pop("run_config", quiet_run_config("CRITICAL")), **kwargs)
 
 
 def open_instance(root: Path) -> Any:
