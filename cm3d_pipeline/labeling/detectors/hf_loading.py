@@ -6,6 +6,7 @@ are imported only here, when a backend is built, so the package imports without 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import re
@@ -80,3 +81,14 @@ def load_pretrained(cls: Any, source: str, local_only: bool, device: str) -> Any
     """`cls.from_pretrained(source)` in eval mode on `device`. `cls` is a concrete transformers class,
     never an Auto class: code a model folder ships (config `auto_map`) is never imported or run."""
     return cls.from_pretrained(source, local_files_only=local_only).to(device).eval()
+
+
+def inference_autocast(device: str) -> contextlib.AbstractContextManager:
+    """Mixed precision for inference on CUDA (bf16 where the card supports it, else fp16); a no-op
+    context on CPU, where autocast would only slow the float32 kernels down."""
+    if not str(device).startswith("cuda"):
+        return contextlib.nullcontext()
+    import torch
+
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.autocast("cuda", dtype=dtype)
