@@ -131,6 +131,8 @@ class Segmenter(dg.ConfigurableResource):
         device: "auto" (cuda when available), "cpu", "cuda".
         grabcut_crop_px, grabcut_iterations, grabcut_margin, grabcut_min_fill: GrabCutSegmenter.
         sam_boxes_per_batch: boxes per SAM mask-decoder call.
+        sam_points_per_batch: point prompts per SAM mask-decoder call in the SAM3D BEV backend
+            (`bev.backend: sam`, which uses this resource's SAM); speed and memory, not the masks.
     """
 
     backend: SegmenterName = "grabcut"
@@ -141,6 +143,7 @@ class Segmenter(dg.ConfigurableResource):
     grabcut_margin: float = 0.15
     grabcut_min_fill: float = 0.1
     sam_boxes_per_batch: int = 64
+    sam_points_per_batch: int = 64
 
     _model: SegmenterBackend | None = PrivateAttr(default=None)
 
@@ -168,7 +171,7 @@ def _grabcut(r: Segmenter) -> SegmenterBackend:
 def _sam(r: Segmenter) -> SegmenterBackend:
     from cm3d_pipeline.labeling.segmenters.sam import SamSegmenter
 
-    return SamSegmenter(r.weights, device=r.device, boxes_per_batch=r.sam_boxes_per_batch)
+    return SamSegmenter(r.weights, device=r.device, boxes_per_batch=r.sam_boxes_per_batch, points_per_batch=r.sam_points_per_batch)
 
 
 def _box(r: Segmenter) -> SegmenterBackend:

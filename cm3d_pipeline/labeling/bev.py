@@ -4,8 +4,9 @@ Frames: the BEV image is in the keyframe's LiDAR frame: column = floor((x + rang
 row = floor((y + range) / cell), so pixel angles equal metric angles. Returned boxes are in
 the global frame (BOX_SCHEMA, class "object", source "sam3d" or "bev_components").
 
-Backends: "sam" prompts a point-prompt segmenter (passed in, see `PointPromptSegmenter`) with a
-grid of points on non-black pixels and keeps masks by predicted IoU, stability and mask NMS;
+Backends: "sam" prompts a point-prompt segmenter (passed in, see `PointPromptSegmenter`; the
+pipeline's is `segmenters.sam.SamSegmenter`) with a grid of points on non-black pixels of the RGB
+rendering and keeps masks by predicted IoU, stability and mask NMS;
 "components" (offline, no SAM weights) takes the 8-connected components of the non-ground
 occupancy image as the masks, score = the fill ratio of the component in its rectangle.
 """
@@ -140,18 +141,55 @@ def sam_masks(bev: BevImage, segmenter: PointPromptSegmenter, config: BevConfig)
     return groups, iou[chosen]
 
 
-def _mask_nms(masks: NDArray, scores: NDArray, iou_threshold: float) -> list[int]:
-    if len(masks) == 0:
+def _mask_nms(masks: NDArray, scores: NDArray, iou_threshold: float, chunk_px: int = 1 << 24) -> list[int]:
+    """Greedy mask NMS: highest score first, drop masks overlapping a kept one by IoU > threshold.
+
+    Memory stays bounded for the full SAM3D setting (up to 32 x 32 prompts on 600 x 600 masks,
+    where an (M, H*W) float copy and its product would take gigabytes): only pairs whose IoU upper
+    bound min(area_i, area_j, box overlap) / (area_i + area_j - that) exceeds the threshold (box
+    overlap of the masks' bounding boxes) are compared pixel by pixel, inside the kept mask's
+    bounding box, at most `chunk_px` pixels at a time. Same result as the full (M, M) IoU matrix.
+
+    Args:
+        masks: (M, H, W) bool.
+        scores: (M,) the ranking (predicted IoU).
+
+    Returns:
+        indices of the kept masks, best first.
+    """
+    m = len(masks)
+    if m == 0:
         return []
-    flat = masks.reshape(len(masks), -1).astype(np.float32)
-    inter = flat @ flat.T
-    area = flat.sum(1)
-    iou = inter / np.maximum(area[:, None] + area[None, :] - inter, 1.0)
-    order = np.argsort(-scores, kind="stable")
+    h, w = masks.shape[1:]
+    area = masks.sum((1, 2), dtype=np.int64)
+    rows, cols = masks.any(2), masks.any(1)
+    # Bounding boxes [r0, r1) x [c0, c1); an empty mask gets an empty box at the origin.
+    r0, c0 = rows.argmax(1), cols.argmax(1)
+    r1 = np.where(area > 0, h - rows[:, ::-1].argmax(1), 0)
+    c1 = np.where(area > 0, w - cols[:, ::-1].argmax(1), 0)
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    done = np.zeros(m, bool)  # kept, or suppressed by a kept mask
     keep: list[int] = []
-    for i in order:  # one step per mask
-        if all(iou[i, j] <= iou_threshold for j in keep):
-            keep.append(int(i))
+    for i in order:  # one step per mask; pixel work only for the kept ones
+        if done[i]:
+            continue
+        keep.append(int(i))
+        done[i] = True
+        overlap = (np.clip(np.minimum(r1, r1[i]) - np.maximum(r0, r0[i]), 0, None)
+                   * np.clip(np.minimum(c1, c1[i]) - np.maximum(c0, c0[i]), 0, None))
+        bound = np.minimum(np.minimum(area, area[i]), overlap)
+        upper = bound / np.maximum(area + area[i] - bound, 1.0)
+        candidates = np.flatnonzero(~done & (upper > iou_threshold))
+        if not len(candidates):
+            continue
+        rs, cs = slice(r0[i], r1[i]), slice(c0[i], c1[i])
+        own = masks[i, rs, cs]
+        step = max(1, chunk_px // max(own.size, 1))
+        for start in range(0, len(candidates), step):  # chunks of candidates, not single masks
+            idx = candidates[start:start + step]
+            inter = (masks[idx, rs, cs] & own).sum((1, 2), dtype=np.int64)  # only the window is copied
+            iou = inter / np.maximum(area[idx] + area[i] - inter, 1.0)
+            done[idx[iou > iou_threshold]] = True
     return keep
 
 
