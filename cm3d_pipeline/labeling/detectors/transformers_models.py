@@ -4,6 +4,12 @@ Both are prompted with every phrase of the synonym table (prompts.py); a box tak
 with the highest score, the phrase maps back to its class, and the class-wise NMS of
 ImageDetector then collapses boxes of synonyms on one object ("sedan" and "car"). Scores are the
 raw sigmoid probabilities.
+
+Batching: ImageDetector.detect gets whatever views the caller batches (detect_keyframes sends
+`batch_size` images, so batch_size=12 is two 6-camera keyframes per call), and `_detect_images`
+runs one forward per image size over all of them. On CUDA the forward runs under bf16 (fp16 on
+cards without bf16) autocast; logits and boxes are cast to float32 before the sigmoid, so
+thresholds, phrase choice and NMS work on float32 as on CPU, where no autocast is used.
 """
 
 from __future__ import annotations
@@ -15,7 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cm3d_pipeline.labeling.detectors.base import Detections, ImageDetector, blind_classes_of
-from cm3d_pipeline.labeling.detectors.hf_loading import load_pretrained, require_transformers, resolve_device, resolve_weights
+from cm3d_pipeline.labeling.detectors.hf_loading import (inference_autocast, load_pretrained, require_transformers, resolve_device,
+                                                         resolve_weights)
 from cm3d_pipeline.labeling.detectors.prompts import PromptTable, load_prompt_table
 
 
@@ -100,8 +107,9 @@ class GroundingDinoDetector(_TransformersDetector):
 
     def _forward(self, rgb: list[NDArray], size: tuple[int, int]) -> list[Detections]:
         inputs = self.processor(images=rgb, text=[self.text] * len(rgb), return_tensors="pt").to(self.device)
-        outputs = self.model(**inputs)
-        probs = outputs.logits.sigmoid().float().cpu().numpy()  # (B, Q, max_text_len)
+        with inference_autocast(self.device):
+            outputs = self.model(**inputs)
+        probs = outputs.logits.float().sigmoid().cpu().numpy()  # (B, Q, max_text_len)
         boxes = outputs.pred_boxes.float().cpu().numpy()  # (B, Q, 4) normalised cx, cy, w, h
         h, w = size
         result = []
@@ -127,8 +135,9 @@ class Owlv2Detector(_TransformersDetector):
         max_len = int(self.model.config.text_config.max_position_embeddings)
         inputs = self.processor(text=[list(self.prompts.phrases)] * len(rgb), images=rgb, return_tensors="pt",
                                 padding="max_length", truncation=True, max_length=max_len).to(self.device)
-        outputs = self.model(**inputs)
-        probs = outputs.logits.sigmoid().float().cpu().numpy()  # (B, patches, phrases)
+        with inference_autocast(self.device):
+            outputs = self.model(**inputs)
+        probs = outputs.logits.float().sigmoid().cpu().numpy()  # (B, patches, phrases)
         boxes = outputs.pred_boxes.float().cpu().numpy()  # (B, patches, 4) normalised to the padded square
         side = float(max(size))
         return [_best_phrases(probs[b], cxcywh_to_xyxy(boxes[b], side, side), self.prompts) for b in range(len(rgb))]
