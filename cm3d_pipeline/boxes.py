@@ -3,6 +3,12 @@
 Convention (METHOD.md section 5): centre (x, y, z) in a named frame (global unless said otherwise),
 `length` along the heading, `width` across it, `height` along +z, `yaw` about +z from +x in
 radians. nuScenes [w, l, h] sizes and scalar-first quaternions exist only at the edges.
+
+Barriers: inside cm3d a barrier's length is its long side (as the shape priors and the
+synthetic world have it, and as a lane heading gives it); nuScenes annotates barriers the other
+way round (heading across the barrier: length ~0.5 m, width ~2 m). `barriers_from_nuscenes` and
+`barriers_to_nuscenes` convert at the nuScenes edges (importers, results JSON); the box itself is
+the same. Barrier orientation is scored modulo pi, so the quarter turn is exact both ways.
 """
 
 from __future__ import annotations
@@ -36,6 +42,34 @@ BOX_SCHEMA = pa.schema(
         ("attribute", pa.string()),  # nuScenes attribute name, "" when none
     ]
 )
+
+
+BARRIER = "barrier"
+
+
+def barriers_from_nuscenes(classes: list[str] | NDArray, length: NDArray, width: NDArray, yaw: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """(length, width, yaw) with nuScenes-style barriers (length < width) turned to cm3d's (length >= width).
+
+    The same rectangle: length and width swap and the yaw turns by -pi/2. Other boxes are unchanged.
+    """
+    length, width, yaw = (np.array(a, dtype=np.float64, copy=True).reshape(-1) for a in (length, width, yaw))
+    turn = (np.asarray(classes, dtype=object) == BARRIER) & (length < width) if len(length) else np.zeros(0, bool)
+    length[turn], width[turn] = width[turn].copy(), length[turn].copy()
+    yaw[turn] = _wrap(yaw[turn] - np.pi / 2)
+    return length, width, yaw
+
+
+def barriers_to_nuscenes(classes: list[str] | NDArray, length: NDArray, width: NDArray, yaw: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Inverse of barriers_from_nuscenes: barriers with length > width written the nuScenes way round."""
+    length, width, yaw = (np.array(a, dtype=np.float64, copy=True).reshape(-1) for a in (length, width, yaw))
+    turn = (np.asarray(classes, dtype=object) == BARRIER) & (length > width) if len(length) else np.zeros(0, bool)
+    length[turn], width[turn] = width[turn].copy(), length[turn].copy()
+    yaw[turn] = _wrap(yaw[turn] + np.pi / 2)
+    return length, width, yaw
+
+
+def _wrap(angle: NDArray) -> NDArray:
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
 def empty_boxes() -> pa.Table:

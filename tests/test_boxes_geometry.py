@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cm3d_pipeline.boxes import BOX_SCHEMA, box_corners, boxes_table, points_in_boxes
+from cm3d_pipeline.boxes import BOX_SCHEMA, barriers_from_nuscenes, barriers_to_nuscenes, box_corners, boxes_table, points_in_boxes
 from cm3d_pipeline.geometry import (
     invert_transform, make_transform, matrix_to_quat, quat_to_matrix, quat_to_yaw, transform_points, yaw_to_quat,
 )
@@ -68,3 +68,20 @@ def test_boxes_table_defaults_and_errors() -> None:
         boxes_table({"x": [1.0], "y": [2.0], "z": [3.0], "length": [4.0], "width": [2.0], "height": [1.0]})
     with pytest.raises(ValueError, match="'class' has 2 rows, expected 1"):
         boxes_table({"x": [1.0], "y": [2.0], "z": [3.0], "length": [4.0], "width": [2.0], "height": [1.0], "yaw": [0.0], "class": ["a", "b"]})
+
+
+def test_barriers_turn_a_quarter_at_the_nuscenes_edge_and_stay_the_same_rectangle() -> None:
+    classes = ["barrier", "barrier", "car"]
+    length, width, yaw = np.array([0.6, 2.3, 4.5]), np.array([2.1, 0.5, 1.8]), np.array([-0.4, 3.0, 1.0])
+    l2, w2, y2 = barriers_from_nuscenes(classes, length, width, yaw)
+    np.testing.assert_allclose(l2, [2.1, 2.3, 4.5])  # nuScenes-style barrier turned; cm3d-style one and the car kept
+    np.testing.assert_allclose(w2, [0.6, 0.5, 1.8])
+    np.testing.assert_allclose(y2, [-0.4 - np.pi / 2, 3.0, 1.0])
+    centre = np.zeros((1, 3))
+    a = box_corners(centre, np.array([[0.6, 2.1, 1.0]]), np.array([-0.4]))[0]
+    b = box_corners(centre, np.array([[2.1, 0.6, 1.0]]), y2[:1])[0]
+    assert np.allclose(np.sort(a, axis=0), np.sort(b, axis=0))
+    back = barriers_to_nuscenes(classes, l2, w2, y2)  # every cm3d barrier leaves the nuScenes way round
+    np.testing.assert_allclose(back[0], [0.6, 0.5, 4.5])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (back[2] - [-0.4, 3.0 + np.pi / 2, 1.0]))), 0.0, atol=1e-12)
+    assert [len(v) for v in barriers_from_nuscenes([], [], [], [])] == [0, 0, 0]

@@ -2,7 +2,8 @@
 
 The edge of the internal box convention (METHOD.md section 5): JSON sizes are [w, l, h] and
 rotations scalar-first quaternions [w, x, y, z] of the yaw; the table has length along the
-heading, width, height and yaw. Every sample given is written, with an empty list when it has no
+heading, width, height and yaw; barriers turn a quarter between cm3d's way round and nuScenes'
+(boxes.barriers_to_nuscenes / barriers_from_nuscenes). Every sample given is written, with an empty list when it has no
 boxes, because the protocol needs every evaluated sample present. Columns the JSON formats do not
 carry (`source`, `track_id`, `heading_source`) are not written; reading fills them with defaults.
 """
@@ -20,7 +21,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cm3d_pipeline.atomic import atomic_write_json
-from cm3d_pipeline.boxes import boxes_table
+from cm3d_pipeline.boxes import barriers_from_nuscenes, barriers_to_nuscenes, boxes_table
 from cm3d_pipeline.evaluation.errors import EvaluationInputError
 from cm3d_pipeline.evaluation.loaders import parse_ground_truth, parse_predictions
 
@@ -109,11 +110,12 @@ def results_to_boxes(
         else:
             raise EvaluationInputError("results", "sample token has no SampleRecord", sample_token=token)
     rec = [records[i] for i in b.sample_index.tolist()]
+    length, width, yaw = barriers_from_nuscenes(b.detection_name.tolist(), b.size_wlh[:, 1], b.size_wlh[:, 0], b.yaw)
     return boxes_table({
         "scene": [r.scene for r in rec], "frame": [r.frame for r in rec], "timestamp": [r.timestamp_ns for r in rec],
         "class": b.detection_name.tolist(), "score": b.detection_score,
         "x": b.translation[:, 0], "y": b.translation[:, 1], "z": b.translation[:, 2],
-        "length": b.size_wlh[:, 1], "width": b.size_wlh[:, 0], "height": b.size_wlh[:, 2], "yaw": b.yaw,
+        "length": length, "width": width, "height": b.size_wlh[:, 2], "yaw": yaw,
         "vx": b.velocity[:, 0], "vy": b.velocity[:, 1], "source": source, "num_points": b.num_pts,
         "attribute": b.attribute_name.tolist(),
     })
@@ -143,7 +145,8 @@ def _results(boxes: pa.Table, samples: Sequence[SampleRecord], *, ground_truth: 
         raise EvaluationInputError(
             "boxes table", f"row {r} (scene {cols['scene'][r]!r}, frame {cols['frame'][r]}) belongs to no given sample"
         )
-    half = np.asarray(cols["yaw"], dtype=np.float64) / 2 if n else np.zeros(0)
+    cols["length"], cols["width"], yaw = (a.tolist() for a in barriers_to_nuscenes(cols["class"], cols["length"], cols["width"], cols["yaw"]))
+    half = np.asarray(yaw, dtype=np.float64) / 2 if n else np.zeros(0)
     qw, qz = np.cos(half).tolist(), np.sin(half).tolist()
     results: dict[str, list] = {s.token: [] for s in samples}
     for r in range(n):

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from cm3d_pipeline.boxes import boxes_table
+from cm3d_pipeline.boxes import barriers_from_nuscenes, boxes_table
 from cm3d_pipeline.classes import CLASS_INDEX
 from cm3d_pipeline.errors import DatasetError
 from cm3d_pipeline.geometry import transform_points
@@ -254,15 +254,17 @@ def _boxes(sample: dict, T_global_from_lidar: NDArray, label_names: dict[int, st
     vel = np.asarray([instances[i].get("velocity", [np.nan, np.nan])[:2] for i in keep], dtype=np.float64).reshape(-1, 2)
     R = T_global_from_lidar[:3, :3]
     centre = transform_points(T_global_from_lidar, box[:, :3])
-    heading = lift_horizontal(R, np.stack([np.cos(box[:, 6]), np.sin(box[:, 6])], 1))
+    # Barriers turn to cm3d's way round in the frame the pickle gives them (LiDAR), then are lifted.
+    length, width, yaw_lidar = barriers_from_nuscenes(classes, box[:, 3], box[:, 4], box[:, 6])
+    heading = lift_horizontal(R, np.stack([np.cos(yaw_lidar), np.sin(yaw_lidar)], 1))
     v_global = lift_horizontal(R, vel)
     own = [instances[i].get("attr_label") for i in keep]
     attributes = _attributes(sample, box, classes, v_global, own)
+    yaw = np.arctan2(heading[:, 1], heading[:, 0])
     return boxes_table({
         "scene": scene, "frame": frame, "timestamp": t_lidar, "class": classes, "score": 1.0,
         "x": centre[:, 0], "y": centre[:, 1], "z": centre[:, 2],
-        "length": box[:, 3], "width": box[:, 4], "height": box[:, 5],
-        "yaw": np.arctan2(heading[:, 1], heading[:, 0]), "vx": v_global[:, 0], "vy": v_global[:, 1],
+        "length": length, "width": width, "height": box[:, 5], "yaw": yaw, "vx": v_global[:, 0], "vy": v_global[:, 1],
         "source": "ground_truth", "heading_source": "ground_truth",
         "track_id": [str(instances[i].get("instance_token", f"{frame}:{i}")) for i in keep],
         "num_points": [int(instances[i].get("num_lidar_pts", -1)) for i in keep], "attribute": attributes,

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow as pa
 
-from cm3d_pipeline.boxes import boxes_table
+from cm3d_pipeline.boxes import barriers_from_nuscenes, boxes_table
 from cm3d_pipeline.errors import DatasetError, MissingExtraError
 from cm3d_pipeline.geometry import make_transform, quat_to_yaw
 from cm3d_pipeline.importers._common import (
@@ -227,5 +227,7 @@ def _boxes(nusc: Any, sample: dict, scene: str, frame: int, t_lidar: int, droppe
         for key, value in values.items():
             cols[key].append(value)
     geometric = {k: np.asarray(cols[k], dtype=np.float64) for k in ("x", "y", "z", "length", "width", "height", "yaw")}
+    geometric["length"], geometric["width"], geometric["yaw"] = barriers_from_nuscenes(
+        cols["class"], geometric["length"], geometric["width"], geometric["yaw"])
     return boxes_table({**cols, **geometric, "scene": scene, "frame": frame, "timestamp": t_lidar, "score": 1.0,
                         "source": "ground_truth", "heading_source": "ground_truth"})

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cm3d_pipeline.boxes import barriers_from_nuscenes, box_corners
 from cm3d_pipeline.errors import Cm3dError, DatasetError
 from cm3d_pipeline.importers.nusc_sample import import_nusc_sample
 from cm3d_pipeline.sensors import SceneLog
@@ -65,8 +66,16 @@ def test_boxes_and_velocities_round_trip_to_the_pickle(imported: Path, sample_in
     bbox = np.array([inst["bbox_3d"] for inst in kept])
     centre, lwh, yaw = boxes_in_lidar(frame)
     np.testing.assert_allclose(centre, bbox[:, :3], atol=1e-6)
-    np.testing.assert_allclose(lwh, bbox[:, 3:6], atol=1e-6)
-    np.testing.assert_allclose(np.angle(np.exp(1j * (yaw - bbox[:, 6]))), 0.0, atol=1e-6)
+    # Barriers turn a quarter to cm3d's way round (length = the long side); the rectangle is the same.
+    names = frame.annotations.column("class").to_pylist()
+    length, width, expected_yaw = barriers_from_nuscenes(names, bbox[:, 3], bbox[:, 4], bbox[:, 6])
+    barrier = np.array(names) == "barrier"
+    assert barrier.sum() >= 5 and np.all(lwh[barrier, 0] >= lwh[barrier, 1]) and np.any(bbox[barrier, 3] < bbox[barrier, 4])
+    np.testing.assert_allclose(lwh, np.c_[length, width, bbox[:, 5]], atol=1e-6)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (yaw - expected_yaw))), 0.0, atol=1e-6)
+    np.testing.assert_allclose(box_corners(centre[barrier], lwh[barrier], yaw[barrier]),
+                               _same_corners(box_corners(bbox[barrier, :3], bbox[barrier, 3:6], bbox[barrier, 6]),
+                                             box_corners(centre[barrier], lwh[barrier], yaw[barrier])), atol=1e-6)
     T = np.linalg.inv(frame.sweep.T_global_from_ego @ frame.T_ego_from_lidar)
     ann = frame.annotations.to_pydict()
     v_lidar = np.c_[ann["vx"], ann["vy"], np.zeros(len(kept))] @ T[:3, :3].T
@@ -76,6 +85,12 @@ def test_boxes_and_velocities_round_trip_to_the_pickle(imported: Path, sample_in
     classes = {"car": 0, "truck": 1, "trailer": 2, "bus": 3, "construction_vehicle": 4, "bicycle": 5,
                "motorcycle": 6, "pedestrian": 7, "traffic_cone": 8, "barrier": 9}
     assert [classes[c] for c in ann["class"]] == [inst["bbox_label_3d"] for inst in kept]
+
+
+def _same_corners(theirs: np.ndarray, ours: np.ndarray) -> np.ndarray:
+    """`theirs` (B, 8, 3) reordered to the corner order of `ours`: nearest corner of the same box."""
+    d = np.linalg.norm(ours[:, :, None] - theirs[:, None], axis=3)
+    return np.take_along_axis(theirs, d.argmin(axis=2)[..., None], axis=1)
 
 
 def test_attributes_are_valid_and_mostly_from_camera_instances(imported: Path) -> None:
