@@ -19,6 +19,7 @@ from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
+from cm3d_pipeline.labeling.config import LabelingConfigError
 from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, lidar_only_labels, load_calibration
 from cm3d_pipeline.labeling.lanes import LaneIndex
 from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame
@@ -26,6 +27,7 @@ from cm3d_pipeline.labeling.nms3d import nms_3d
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labeling.records import MASK_SCHEMA
 from resources.labeling import LabelingSettings
+from resources.models import Segmenter
 from resources.sensor_logs import SensorLogStore
 from resources.training import LabelStoreRoot
 
@@ -49,11 +51,12 @@ def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, 
     return versioned_output(context, out, stage_settings("lidar_sweeps", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="2", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
+@frame_asset(GROUP, code_version="3", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
 def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
                   scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray],
                   camera_masks: dict[str, pa.Table]) -> dg.Output:
-    """Masks lifted to cuboids per keyframe (BOX_SCHEMA, global frame), lane index built once per scene."""
+    """Masks lifted to cuboids per keyframe (BOX_SCHEMA, global frame), lane index built once per scene;
+    local ground, per-object motion (vx, vy) and fitted headings as the labeling settings say."""
     cfg = labeling.config()
     priors = load_shape_priors(cfg.lift.shape_priors)
     out: dict[str, pa.Table] = {}
@@ -65,7 +68,8 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
             for key, index in frames:
                 masks = camera_masks.get(key, MASK_SCHEMA.empty_table())
                 points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
-                result = lift_frame(masks, points, FrameGeometry.from_keyframe(log.keyframe(index)), lanes, priors, cfg.lift)
+                result = lift_frame(masks, points, FrameGeometry.from_keyframe(log.keyframe(index)), lanes, priors, cfg.lift,
+                                    ground=cfg.ground, motion=cfg.motion)
                 out[key] = result.boxes
                 reasons.update(result.reasons)
                 sources.update(result.heading_sources)
@@ -73,12 +77,14 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
         "frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
         "empty_frames": sum(t.num_rows == 0 for t in out.values()),
         "heading_sources": dg.MetadataValue.json(dict(sources)), "reasons": dg.MetadataValue.json(dict(reasons)),
-        "shape_priors": priors.name, "config": dg.MetadataValue.json(cfg.lift.__dict__ | {"lane_heading_classes": list(cfg.lift.lane_heading_classes)}),
+        "moving_boxes": sum(int(np.count_nonzero(np.hypot(t.column("vx").to_numpy(), t.column("vy").to_numpy()) > 0)) for t in out.values()),
+        "shape_priors": priors.name,
+        "config": dg.MetadataValue.json({"lift": cfg.to_dict()["lift"], "ground": cfg.to_dict()["ground"], "motion": cfg.to_dict()["motion"]}),
     })
     return versioned_output(context, out, stage_settings("frame_cuboids", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="1", with_manifest=False)
+@frame_asset(GROUP, code_version="2", with_manifest=False)
 def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, frame_cuboids: dict[str, pa.Table]) -> dg.Output:
     """Frame cuboids after per-class circle NMS across cameras (pass-through when switched off)."""
     cfg = labeling.config().nms
@@ -89,10 +95,20 @@ def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, f
 
 
 @frame_asset(GROUP, code_version="1", lidar_sweeps=dg.AssetIn())
-def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
+def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore, segmenter: Segmenter,
               scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray]) -> dg.Output:
-    """Class-agnostic LiDAR-only boxes per keyframe (BOX_SCHEMA, global frame, class "object")."""
+    """Class-agnostic LiDAR-only boxes per keyframe (BOX_SCHEMA, global frame, class "object").
+
+    `bev.backend: sam` (SAM3D) prompts the run's `segmenter` resource, which must then be the
+    "sam" backend (its model loads once per run); "components" (the offline default) uses no model.
+    """
     cfg = labeling.config().bev
+    model = None
+    if cfg.backend == "sam":
+        if segmenter.backend != "sam":
+            raise LabelingConfigError("bev.backend", cfg.backend, f"needs the segmenter resource's backend 'sam', not "
+                                      f"{segmenter.backend!r} (set segmenter backend/weights, or bev.backend 'components')")
+        model = segmenter.get()
     out: dict[str, pa.Table] = {}
     reasons: Counter = Counter()
     backend = ""
@@ -101,7 +117,7 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
             for key, index in frames:
                 geo = FrameGeometry.from_keyframe(log.keyframe(index))
                 result = make_bev_boxes(lidar_sweeps.get(key, np.zeros((0, 5), np.float32)), geo.T_global_from_lidar, cfg,
-                                        scene=scene, frame=index, timestamp_ns=geo.timestamp_ns)
+                                        segmenter=model, scene=scene, frame=index, timestamp_ns=geo.timestamp_ns)
                 out[key], backend = result.boxes, result.backend
                 reasons.update([result.reason] if result.reason else [])
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
@@ -109,7 +125,7 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
     return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="3", deps=["fusion_calibration"])
+@frame_asset(GROUP, code_version="4", deps=["fusion_calibration"])
 def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSettings, label_store: LabelStoreRoot,
                         scene_manifest: dict[str, dict], nms_cuboids: dict[str, pa.Table],
                         bev_boxes: dict[str, pa.Table]) -> dg.Output:
@@ -118,17 +134,19 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSet
     A keyframe without camera images gets its LiDAR-only boxes instead, class "object"
     (`fusion.label_lidar_only_frames`). The LiDAR-only scores are calibrated by the
     `fusion_calibration` asset when it is materialized (and `fusion.use_calibration` is on),
-    else left as they are: a refit marks this stage stale.
+    else left as they are: a refit marks this stage stale. Unmatched LiDAR-only boxes are kept
+    as proposals classed by shape (`fusion.keep_unmatched_lidar`).
     """
     cfg = labeling.config().fusion
     artifact = label_store.store.find("fusion_calibration") if cfg.use_calibration else None
     calibration = load_calibration(artifact) if artifact is not None else ScoreCalibration()
     lidar_only = _lidar_only_keys(context, scene_manifest) if cfg.label_lidar_only_frames else set()
+    priors = load_shape_priors(labeling.config().lift.shape_priors)
     out: dict[str, pa.Table] = {}
     stats: Counter = Counter()
     for key, boxes in nms_cuboids.items():
         lidar = bev_boxes.get(key, empty_boxes())
-        result = lidar_only_labels(lidar, calibration) if key in lidar_only else fuse_boxes(boxes, lidar, calibration, cfg)
+        result = lidar_only_labels(lidar, calibration) if key in lidar_only else fuse_boxes(boxes, lidar, calibration, cfg, priors)
         out[key] = result.boxes
         stats.update(result.stats)
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from cm3d_pipeline.classes import CLASSES
 from cm3d_pipeline.errors import ConfigValueError
 
 SweepDirection = Literal["past", "future"]
@@ -20,12 +21,20 @@ PriorTable = Literal["llm", "dataset_mean"]
 BevBackend = Literal["components", "sam"]
 CalibrationMethod = Literal["temperature", "linear"]
 
+BY_SHAPE = "by_shape"
 LANE_HEADING_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "barrier")
 
 # CenterPoint's circle-NMS radii, squared metres on BEV centre distance (METHOD.md section 2).
 NMS_THRESHOLDS_M2 = {
     "car": 4.0, "truck": 12.0, "construction_vehicle": 12.0, "bus": 10.0, "trailer": 10.0,
     "barrier": 1.0, "motorcycle": 0.85, "bicycle": 0.85, "pedestrian": 0.175, "traffic_cone": 0.175,
+}
+
+
+# Fastest plausible speed per class (m/s) for the motion search; cones and barriers never move.
+MAX_SPEED_MPS = {
+    "car": 20.0, "truck": 20.0, "bus": 20.0, "trailer": 20.0, "construction_vehicle": 10.0,
+    "motorcycle": 20.0, "bicycle": 10.0, "pedestrian": 3.0,
 }
 
 
@@ -67,6 +76,75 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class GroundConfig:
+    """The local ground estimate per keyframe (labeling/ground.py), used by lifting and the BEV boxes.
+
+    Attributes:
+        enabled: switch; False keeps the paper's ground handling (box bottom = lowest masked
+            point; BEV ground = one modal height per frame).
+        cell_m: grid cell size.
+        range_m: the grid covers this far from the points' xy median in x and y.
+        quantile: per cell, this quantile of the point heights is the ground.
+        max_step_m: a cell this far above the low (20th percentile) cells of its neighbourhood is not ground (a
+            car roof hiding the road); its height is taken from the nearest ground cell.
+        window_cells: side of that neighbourhood, cells.
+        margin_m: points lower than ground + margin are ground: they leave the masks before
+            the medoid and the BEV image.
+    """
+
+    enabled: bool = True
+    cell_m: float = 1.0
+    range_m: float = 80.0
+    quantile: float = 0.1
+    max_step_m: float = 0.1
+    window_cells: int = 7
+    margin_m: float = 0.2
+
+    def __post_init__(self) -> None:
+        _require(self.cell_m > 0, "ground.cell_m", self.cell_m, "must be > 0")
+        _require(self.range_m > 0 and self.range_m / self.cell_m <= 4096, "ground.range_m", self.range_m,
+                 "must be > 0 and at most 4096 cells from the centre")
+        _require(0 <= self.quantile <= 1, "ground.quantile", self.quantile, "must be in [0, 1]")
+        _require(self.max_step_m > 0, "ground.max_step_m", self.max_step_m, "must be > 0 (inf keeps every cell)")
+        _require(self.window_cells >= 1 and self.window_cells % 2 == 1, "ground.window_cells", self.window_cells, "must be odd and >= 1")
+        _require(self.margin_m >= 0, "ground.margin_m", self.margin_m, "must be >= 0")
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Per-object motion from the accumulated sweeps (labeling/motion.py): velocity and compensation.
+
+    Attributes:
+        enabled: switch; estimate each lifted object's BEV velocity by matching its keyframe
+            points to the past sweeps' points around it, move its past-sweep points to the
+            keyframe time, and write the velocity into the box (vx, vy). Needs accumulation
+            (a keyframe sweep alone gives no motion: velocity 0).
+        max_speed_mps: per class, the search covers speeds up to this; classes not listed
+            (traffic cones, barriers) never move, so their points are never shifted.
+        cell_m: BEV raster cell of the matching.
+        min_speed_mps: slower estimates count as static (velocity 0, points left alone).
+        min_gain: the best match must score this much above the zero-motion match (ratio)
+            for the object to count as moving.
+        min_points: objects with fewer keyframe points are left static.
+    """
+
+    enabled: bool = True
+    max_speed_mps: dict[str, float] = field(default_factory=lambda: dict(MAX_SPEED_MPS))
+    cell_m: float = 0.2
+    min_speed_mps: float = 0.5
+    min_gain: float = 1.1
+    min_points: int = 10
+
+    def __post_init__(self) -> None:
+        bad = {k: v for k, v in self.max_speed_mps.items() if not v > 0}
+        _require(not bad, "motion.max_speed_mps", bad, "speeds must be > 0 m/s")
+        _require(self.cell_m > 0, "motion.cell_m", self.cell_m, "must be > 0")
+        _require(self.min_speed_mps >= 0, "motion.min_speed_mps", self.min_speed_mps, "must be >= 0")
+        _require(self.min_gain >= 1, "motion.min_gain", self.min_gain, "must be >= 1")
+        _require(self.min_points >= 1, "motion.min_points", self.min_points, "must be >= 1")
+
+
+@dataclass(frozen=True)
 class LiftConfig:
     """Mask-to-cuboid lifting (frame_cuboids).
 
@@ -90,6 +168,16 @@ class LiftConfig:
         fixed_heading_rad: heading of classes without a lane heading (and of fallbacks).
         compensate_medoid: ablation switch; push the centre away from the ego by
             d = min(l / (2|cos(theta - alpha)|), w / (2|sin(theta - alpha)|)).
+        heading_fit: switch; fit the heading of `heading_fit_classes` to the masked points (an
+            L-shape search over yaw in BEV, labeling/shape_fit.py) where no lane is near or the
+            lane disagrees by more than `lane_agreement_deg`; direction from the object's motion,
+            else the lane, else the ego's heading. Source "lshape" / "lshape_motion".
+        heading_fit_classes: classes whose heading may come from the fit (elongated ones).
+        lane_agreement_deg: a fitted heading further than this from the lane's (mod 180) wins.
+        centre_fit: switch; place the prior-size box against the visible faces of the masked
+            points (the side facing the ego) instead of pushing the medoid along the ray.
+        fit_radius_m: points farther than this plus the prior's half diagonal from the medoid
+            are left out of the fit (mask leakage onto the background).
     """
 
     min_depth_m: float = 2.3
@@ -107,8 +195,16 @@ class LiftConfig:
     lane_max_distance_m: float = 10.0
     fixed_heading_rad: float = 0.0
     compensate_medoid: bool = True
+    heading_fit: bool = True
+    heading_fit_classes: tuple[str, ...] = ("car", "truck", "bus", "trailer", "construction_vehicle", "barrier",
+                                            "motorcycle", "bicycle")
+    lane_agreement_deg: float = 30.0
+    centre_fit: bool = True
+    fit_radius_m: float = 0.5
 
     def __post_init__(self) -> None:
+        _require(0 <= self.lane_agreement_deg <= 90, "lift.lane_agreement_deg", self.lane_agreement_deg, "must be in [0, 90]")
+        _require(self.fit_radius_m >= 0, "lift.fit_radius_m", self.fit_radius_m, "must be >= 0")
         _require(self.min_depth_m >= 0, "lift.min_depth_m", self.min_depth_m, "must be >= 0")
         _require(self.erosion_kernel_px >= 1, "lift.erosion_kernel_px", self.erosion_kernel_px, "must be >= 1")
         _require(self.erosion_iterations >= 0, "lift.erosion_iterations", self.erosion_iterations, "must be >= 0")
@@ -193,8 +289,15 @@ class FusionConfig:
     Attributes:
         enabled: ablation switch; False returns the CM3D boxes unchanged.
         match_iou: Hungarian matching on rotated BEV IoU keeps pairs at or above this.
-        keep_unmatched_lidar: keep LiDAR-only boxes no CM3D box matched (the paper drops them).
-        unmatched_lidar_class: class given to kept unmatched LiDAR-only boxes.
+        keep_unmatched_lidar: switch; keep LiDAR-only boxes no CM3D box matched as extra labels
+            (proposals for objects the 2D detector missed; the paper drops them).
+        unmatched_lidar_class: class of the kept boxes: "by_shape" (the class whose shape prior
+            is nearest the box's size, labeling/proposals.py; boxes near no prior are dropped)
+            or one fixed class name.
+        proposal_max_size_error: "by_shape" keeps a box only if the mean |log(size / prior)|
+            over length, width and height is at most this (0.3: about 35 % off per side).
+        proposal_score_scale: the kept boxes' calibrated scores are multiplied by this, so they
+            rank below camera-backed boxes.
         use_calibration: calibrate the LiDAR-only scores with the `fusion_calibration` asset when
             it is materialized (a dependency of fused_pseudo_labels, so a refit marks it stale).
         label_lidar_only_frames: a keyframe without any camera image (a LiDAR-only log, or an
@@ -204,13 +307,19 @@ class FusionConfig:
 
     enabled: bool = True
     match_iou: float = 0.2
-    keep_unmatched_lidar: bool = False
-    unmatched_lidar_class: str = "car"
+    keep_unmatched_lidar: bool = True
+    unmatched_lidar_class: str = "by_shape"
+    proposal_max_size_error: float = 0.3
+    proposal_score_scale: float = 0.1
     use_calibration: bool = True
     label_lidar_only_frames: bool = True
 
     def __post_init__(self) -> None:
         _require(0 < self.match_iou <= 1, "fusion.match_iou", self.match_iou, "must be in (0, 1]")
+        _require(self.unmatched_lidar_class == BY_SHAPE or self.unmatched_lidar_class in CLASSES, "fusion.unmatched_lidar_class",
+                 self.unmatched_lidar_class, f"must be {BY_SHAPE!r} or one of {list(CLASSES)}")
+        _require(self.proposal_max_size_error > 0, "fusion.proposal_max_size_error", self.proposal_max_size_error, "must be > 0")
+        _require(0 < self.proposal_score_scale <= 1, "fusion.proposal_score_scale", self.proposal_score_scale, "must be in (0, 1]")
 
 
 @dataclass(frozen=True)
@@ -220,11 +329,13 @@ class LabelingConfig:
     Attributes:
         synonym_prompts: ablation switch read by the 2D stage (prompt synonyms); recorded here
             so one config regenerates a whole ablation row.
-        sweeps, lift, nms, bev, fusion: the stage configs.
+        sweeps, ground, motion, lift, nms, bev, fusion: the stage configs.
     """
 
     synonym_prompts: bool = True
     sweeps: SweepConfig = field(default_factory=SweepConfig)
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
     lift: LiftConfig = field(default_factory=LiftConfig)
     nms: NmsConfig = field(default_factory=NmsConfig)
     bev: BevConfig = field(default_factory=BevConfig)
@@ -237,7 +348,7 @@ class LabelingConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "LabelingConfig":
         """Inverse of to_dict; unknown keys raise LabelingConfigError."""
-        parts = {"sweeps": SweepConfig, "lift": LiftConfig, "nms": NmsConfig, "bev": BevConfig, "fusion": FusionConfig}
+        parts = {"sweeps": SweepConfig, "ground": GroundConfig, "motion": MotionConfig, "lift": LiftConfig, "nms": NmsConfig, "bev": BevConfig, "fusion": FusionConfig}
         kwargs: dict[str, Any] = {}
         for key, value in data.items():
             if key == "synonym_prompts":
@@ -262,14 +373,23 @@ class LabelingConfig:
         return LabelingConfig.from_dict(data)
 
 
+# The switches beyond the paper, in the order the ablation adds them after the paper's rows.
+BEYOND_PAPER_STEPS = (("+ground", "ground.enabled"), ("+motion", "motion.enabled"), ("+heading_fit", "lift.heading_fit"),
+                      ("+centre_fit", "lift.centre_fit"), ("+lidar_proposals", "fusion.keep_unmatched_lidar"))
+
+
 def ablation_configs() -> dict[str, LabelingConfig]:
-    """The paper's cumulative ablation rows (baseline, + prompts, ..., + late fusion) as configs."""
+    """The cumulative ablation rows as configs: the paper's (baseline, + prompts, ..., + late
+    fusion, every switch beyond the paper off), then one row per switch beyond the paper; the
+    last row is the defaults."""
     off = LabelingConfig().with_overrides(**{
         "synonym_prompts": False, "sweeps.accumulate": False, "lift.erode_masks": False,
         "lift.compensate_medoid": False, "nms.enabled": False, "fusion.enabled": False,
+        **{switch: False for _, switch in BEYOND_PAPER_STEPS},
     })
     steps = [("+prompts", "synonym_prompts"), ("+accumulation", "sweeps.accumulate"), ("+erosion", "lift.erode_masks"),
-             ("+compensation", "lift.compensate_medoid"), ("+nms", "nms.enabled"), ("+late_fusion", "fusion.enabled")]
+             ("+compensation", "lift.compensate_medoid"), ("+nms", "nms.enabled"), ("+late_fusion", "fusion.enabled"),
+             *BEYOND_PAPER_STEPS]
     rows = {"baseline": off}
     current = off
     for name, switch in steps:
@@ -286,8 +406,9 @@ def _build(cls: type, name: str, value: Any) -> Any:
     if unknown:
         raise LabelingConfigError(f"{name}.{unknown[0]}", value[unknown[0]], "unknown field")
     kwargs = {k: _unjson(v) for k, v in value.items()}
-    if "lane_heading_classes" in kwargs:
-        kwargs["lane_heading_classes"] = tuple(kwargs["lane_heading_classes"])
+    for name in ("lane_heading_classes", "heading_fit_classes"):
+        if name in kwargs:
+            kwargs[name] = tuple(kwargs[name])
     return cls(**kwargs)
 
 

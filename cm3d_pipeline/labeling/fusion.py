@@ -5,7 +5,8 @@ are first mapped to CM3D's scale by a `ScoreCalibration` fitted on a held-out la
 (never the evaluation labels) and stored as a versioned JSON artifact. For a matched pair the
 geometry (centre, size, heading) comes from the more confident box after calibration; class,
 score and attribute stay CM3D's. Unmatched CM3D boxes are kept unchanged; unmatched LiDAR-only
-boxes are dropped unless the config keeps them. A frame without camera images has no CM3D boxes
+boxes are kept as proposals for objects the cameras missed, classed by shape
+(labeling/proposals.py), unless `keep_unmatched_lidar` is off (the paper drops them). A frame without camera images has no CM3D boxes
 to fuse: `lidar_only_labels` makes its LiDAR-only boxes its labels (class-agnostic "object").
 """
 
@@ -24,7 +25,9 @@ from cm3d_pipeline.atomic import atomic_write_json
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.iou import bev_iou_matrix
 from cm3d_pipeline.geometry import wrap_angle
-from cm3d_pipeline.labeling.config import CalibrationMethod, FusionConfig
+from cm3d_pipeline.labeling.config import BY_SHAPE, CalibrationMethod, FusionConfig
+from cm3d_pipeline.labeling.priors import ShapePriors, load_shape_priors
+from cm3d_pipeline.labeling.proposals import proposals_from_lidar
 
 CALIBRATION_FORMAT = "cm3d.score_calibration"
 CALIBRATION_VERSION = 1
@@ -159,8 +162,12 @@ class FusionResult:
     stats: dict[str, int] = field(default_factory=dict)
 
 
-def fuse_boxes(cm3d: pa.Table, lidar: pa.Table, calibration: ScoreCalibration, config: FusionConfig) -> FusionResult:
-    """Late fusion of one frame's CM3D boxes with its LiDAR-only boxes (both BOX_SCHEMA, global)."""
+def fuse_boxes(cm3d: pa.Table, lidar: pa.Table, calibration: ScoreCalibration, config: FusionConfig,
+               priors: ShapePriors | None = None) -> FusionResult:
+    """Late fusion of one frame's CM3D boxes with its LiDAR-only boxes (both BOX_SCHEMA, global).
+
+    `priors` class the kept unmatched LiDAR-only boxes (fusion.unmatched_lidar_class "by_shape";
+    default: the "llm" table)."""
     if not config.enabled:
         return FusionResult(cm3d, {"cm3d": cm3d.num_rows, "lidar": lidar.num_rows, "matched": 0, "fusion": 0})
     pairs, _ = match_bev(cm3d, lidar, config.match_iou)
@@ -181,14 +188,23 @@ def fuse_boxes(cm3d: pa.Table, lidar: pa.Table, calibration: ScoreCalibration, c
     for name, values in cols.items():
         out = out.set_column(out.schema.get_field_index(name), name, pa.array(values, out.schema.field(name).type))
     unmatched = np.setdiff1d(np.arange(lidar.num_rows), pairs[:, 1])
+    kept = 0
     if config.keep_unmatched_lidar and len(unmatched):
-        extra = lidar.take(pa.array(unmatched))
-        extra = extra.set_column(extra.schema.get_field_index("class"), "class", pa.array([config.unmatched_lidar_class] * len(unmatched)))
-        extra = extra.set_column(extra.schema.get_field_index("score"), "score", pa.array(lidar_scores[unmatched]))
+        extra = unmatched_lidar_labels(lidar.take(pa.array(unmatched)), lidar_scores[unmatched], config, priors)
+        kept = extra.num_rows
         out = pa.concat_tables([out, extra.cast(out.schema)])
     stats = {"cm3d": cm3d.num_rows, "lidar": lidar.num_rows, "matched": int(len(pairs)), "geometry_from_lidar": int(len(take)),
-             "lidar_unmatched": int(len(unmatched)), "lidar_kept": int(len(unmatched)) if config.keep_unmatched_lidar else 0}
+             "lidar_unmatched": int(len(unmatched)), "lidar_kept": kept}
     return FusionResult(out, stats)
+
+
+def unmatched_lidar_labels(extra: pa.Table, scores: NDArray, config: FusionConfig, priors: ShapePriors | None) -> pa.Table:
+    """The unmatched LiDAR-only boxes kept as labels: classed by shape (proposals) or one fixed class."""
+    if config.unmatched_lidar_class == BY_SHAPE:
+        return proposals_from_lidar(extra, scores, priors or load_shape_priors(), max_size_error=config.proposal_max_size_error,
+                                    score_scale=config.proposal_score_scale)
+    extra = extra.set_column(extra.schema.get_field_index("class"), "class", pa.array([config.unmatched_lidar_class] * extra.num_rows))
+    return extra.set_column(extra.schema.get_field_index("score"), "score", pa.array(scores * config.proposal_score_scale))
 
 
 def lidar_only_labels(lidar: pa.Table, calibration: ScoreCalibration) -> FusionResult:

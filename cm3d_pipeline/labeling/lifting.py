@@ -19,18 +19,27 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from cm3d_pipeline.boxes import boxes_table, empty_boxes
+from cm3d_pipeline.geometry import wrap_angle, yaw_of_transform
 from cm3d_pipeline.labeling.accumulate import lidar_to_global
-from cm3d_pipeline.labeling.config import LiftConfig
+from cm3d_pipeline.labeling.config import GroundConfig, LiftConfig, MotionConfig
+from cm3d_pipeline.labeling.ground import GroundGrid, estimate_ground
 from cm3d_pipeline.labeling.lanes import LaneIndex
 from cm3d_pipeline.labeling.mask_points import mask_point_groups
 from cm3d_pipeline.labeling.medoid import medoid_index
+from cm3d_pipeline.labeling.motion import ObjectMotion, compensate, estimate_motion
 from cm3d_pipeline.labeling.priors import ShapePriors
+from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, facing, lshape_axes
 from cm3d_pipeline.sensors.records import CameraInfo, Keyframe
 
 ATTRIBUTES = {
     "car": "vehicle.stopped", "truck": "vehicle.stopped", "bus": "vehicle.stopped", "trailer": "vehicle.stopped",
     "construction_vehicle": "vehicle.stopped", "pedestrian": "pedestrian.standing",
     "motorcycle": "cycle.without_rider", "bicycle": "cycle.without_rider", "traffic_cone": "", "barrier": "",
+}
+MOVING_ATTRIBUTES = {
+    "car": "vehicle.moving", "truck": "vehicle.moving", "bus": "vehicle.moving", "trailer": "vehicle.moving",
+    "construction_vehicle": "vehicle.moving", "pedestrian": "pedestrian.moving",
+    "motorcycle": "cycle.with_rider", "bicycle": "cycle.with_rider",
 }
 SOURCE = "cm3d"
 
@@ -43,6 +52,7 @@ class FrameGeometry:
         T_global_from_lidar: (4, 4) LiDAR pose at the keyframe time; its translation is the
             ego position of the compensation's bearing alpha.
         T_global_from_ego_at_camera: per camera with an image, ego pose at the image time.
+        ego_yaw_rad: the ego's heading at the keyframe (the shape fit's default facing).
     """
 
     scene: str
@@ -51,12 +61,14 @@ class FrameGeometry:
     cameras: dict[str, CameraInfo]
     T_global_from_ego_at_camera: dict[str, NDArray]
     T_global_from_lidar: NDArray
+    ego_yaw_rad: float = 0.0
 
     @classmethod
     def from_keyframe(cls, keyframe: Keyframe) -> "FrameGeometry":
-        T = np.asarray(keyframe.sweep.T_global_from_ego) @ np.asarray(keyframe.T_ego_from_lidar)
+        T_ego = np.asarray(keyframe.sweep.T_global_from_ego)
+        T = T_ego @ np.asarray(keyframe.T_ego_from_lidar)
         return cls(keyframe.scene, keyframe.index, keyframe.timestamp_ns, dict(keyframe.cameras),
-                   dict(keyframe.T_global_from_ego_at_camera), T)
+                   dict(keyframe.T_global_from_ego_at_camera), T, yaw_of_transform(T_ego))
 
     @property
     def ego_xy(self) -> NDArray:
@@ -135,6 +147,115 @@ def assign_headings(
     return yaw, sources
 
 
+@dataclass
+class ObjectPoints:
+    """What lifting measured on one object's points (global frame, ground removed when known).
+
+    Attributes:
+        seed: (3,) medoid of the (motion-compensated) points.
+        bottom: box bottom height: the ground under the seed, else the lowest point.
+        fit_xy: (M, 2) the points the shape fit uses (near the seed).
+        motion: the object's estimated motion.
+    """
+
+    seed: NDArray
+    bottom: float
+    fit_xy: NDArray
+    motion: ObjectMotion
+
+
+def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPoints | None", lwh: NDArray,
+                   ground: GroundGrid | None, motion_config: MotionConfig | None, config: LiftConfig,
+                   ground_margin_m: float) -> ObjectPoints:
+    """Seed, bottom, fit points and motion of one object from its masked points (N, 3), global.
+
+    Ground points (below ground + margin) are dropped first unless that leaves none. With
+    motion on, the keyframe points near their medoid (mask leakage onto the background left
+    out) are matched to the past sweeps, and the past points are moved to the keyframe time
+    before the medoid.
+    """
+    p = points
+    if ground is not None:
+        keep = ground.above_ground(p) >= ground_margin_m
+        if keep.any():
+            p, lag = p[keep], (lag[keep] if lag is not None else None)
+    radius = float(np.hypot(lwh[0], lwh[1])) / 2 + config.fit_radius_m
+    motion = ObjectMotion.static()
+    max_speed = motion_config.max_speed_mps.get(cls, 0.0) if motion_config is not None else 0.0
+    if max_speed > 0 and lag is not None and past is not None:
+        now = p[np.abs(lag) < 1e-4]
+        if len(now):
+            now = _near(now, _medoid(now, config), radius)
+            motion = estimate_motion(now[:, :2], *past.near(now[:, :2].mean(axis=0), radius + max_speed * past.max_lag_s),
+                                     motion_config, max_speed)
+        if motion.moving:
+            p = p.copy()
+            p[:, :2] = compensate(p[:, :2], lag, motion.velocity)
+    seed = _medoid(p, config)
+    bottom = float(ground.height_at(seed[None, :2])[0]) if ground is not None else float(p[:, 2].min())
+    return ObjectPoints(seed, bottom, _near(p, seed, radius)[:, :2], motion)
+
+
+def _medoid(p: NDArray, config: LiftConfig) -> NDArray:
+    return p[medoid_index(p, chunk_rows=config.medoid_chunk_rows, max_points=config.medoid_max_points, seed=config.subsample_seed)]
+
+
+def _near(p: NDArray, centre: NDArray, radius: float) -> NDArray:
+    """The rows of p within `radius` of centre in BEV."""
+    return p[np.hypot(p[:, 0] - centre[0], p[:, 1] - centre[1]) <= radius]
+
+
+class PastPoints:
+    """The non-ground points of the other sweeps (time lag != 0), sorted by x for radius queries."""
+
+    def __init__(self, points_global: NDArray, lag: NDArray, ground: GroundGrid | None, ground_margin_m: float) -> None:
+        past = np.abs(lag) >= 1e-4
+        if ground is not None:
+            past &= ground.above_ground(points_global) >= ground_margin_m
+        order = np.argsort(points_global[past, 0], kind="stable")
+        self.xy = points_global[past, :2][order]
+        self.lag = lag[past][order]
+        self.max_lag_s = float(np.abs(self.lag).max()) if len(self.lag) else 0.0
+
+    def near(self, centre_xy: NDArray, radius: float) -> tuple[NDArray, NDArray]:
+        """(P, 2) xy and (P,) lags of the points within `radius` (a square window) of centre_xy."""
+        lo, hi = np.searchsorted(self.xy[:, 0], [centre_xy[0] - radius, centre_xy[0] + radius])
+        xy, lag = self.xy[lo:hi], self.lag[lo:hi]
+        ok = np.abs(xy[:, 1] - centre_xy[1]) <= radius
+        return xy[ok], lag[ok]
+
+
+def fit_headings(objects: list[ObjectPoints], classes: list[str], lwh: NDArray, yaw: NDArray, sources: list[str],
+                 geometry: FrameGeometry, nearest_lane_yaw: NDArray, config: LiftConfig) -> tuple[NDArray, list[str]]:
+    """Headings fitted to the objects' points where no lane gives one or the lane disagrees.
+
+    The reference direction is the object's motion, else the nearest lane's travel direction
+    at any distance (parked cars face along the road), else the ego's heading.
+    Boxes of other classes, or with fewer than 3 fit points, keep their heading; a moving object
+    of any class faces its motion.
+    """
+    yaw, sources = yaw.copy(), list(sources)
+    agree = np.deg2rad(config.lane_agreement_deg)
+    for i, obj in enumerate(objects):
+        moving = obj.motion.moving
+        motion_yaw = float(np.arctan2(obj.motion.velocity[1], obj.motion.velocity[0]))
+        if classes[i] not in config.heading_fit_classes or len(obj.fit_xy) < 3:
+            if moving:
+                yaw[i], sources[i] = motion_yaw, "motion"
+            continue
+        fit = lshape_axes(obj.fit_xy)
+        lane = sources[i] == "lane"
+        road = nearest_lane_yaw[i] if np.isfinite(nearest_lane_yaw[i]) else geometry.ego_yaw_rad
+        reference = motion_yaw if moving else road
+        fitted = choose_heading(fit, lwh[i, 0], lwh[i, 1], reference)
+        if lane and abs(wrap_angle(2 * (fitted - yaw[i]))) / 2 <= agree:
+            if moving:
+                yaw[i] = float(facing(yaw[i], motion_yaw))
+            continue
+        yaw[i], sources[i] = fitted, "lshape_motion" if moving else "lshape"
+    return yaw, sources
+
+
 def cuboids_from_point_groups(
     points_global: NDArray,
     groups: list[NDArray],
@@ -144,6 +265,11 @@ def cuboids_from_point_groups(
     lane_index: LaneIndex | None,
     priors: ShapePriors,
     config: LiftConfig,
+    *,
+    time_lag: NDArray | None = None,
+    ground: GroundGrid | None = None,
+    ground_margin_m: float = 0.2,
+    motion: MotionConfig | None = None,
 ) -> pa.Table:
     """One cuboid per non-empty point group (the group-to-box half of lifting).
 
@@ -152,31 +278,66 @@ def cuboids_from_point_groups(
         groups: per object, int indices into points_global (each non-empty).
         classes, scores: per object, the class and the 2D score.
         lane_index: the scene's lane index, or None when the scene has no map.
+        time_lag: (N,) time lag of each point (lidar_sweeps column 4); needed by motion.
+        ground: the frame's ground grid (global frame), None for the paper's lowest-point bottoms.
+        ground_margin_m: points this close to the ground are ground.
+        motion: motion estimation settings, None to leave every object static.
 
     Returns:
-        BOX_SCHEMA table, global frame, in group order.
+        BOX_SCHEMA table, global frame, in group order; vx, vy from the motion estimate.
     """
     if not groups:
         return empty_boxes()
     pts = np.asarray(points_global, dtype=np.float64)[:, :3]
-    seeds = np.empty((len(groups), 3))
-    bottoms = np.empty(len(groups))
-    for i, g in enumerate(groups):
-        p = pts[g]
-        seeds[i] = p[medoid_index(p, chunk_rows=config.medoid_chunk_rows, max_points=config.medoid_max_points,
-                                  seed=config.subsample_seed)]
-        bottoms[i] = p[:, 2].min()
+    lag = None if time_lag is None else np.asarray(time_lag, dtype=np.float64)
     lwh = priors.lwh(classes)
+    past = PastPoints(pts, lag, ground, ground_margin_m) if motion is not None and lag is not None else None
+    objects = [measure_object(classes[i], pts[g], None if lag is None else lag[g], past, lwh[i], ground, motion, config, ground_margin_m)
+               for i, g in enumerate(groups)]
+    seeds = np.array([o.seed for o in objects])
+    bottoms = np.array([o.bottom for o in objects])
+    velocity = np.array([o.motion.velocity for o in objects])
     yaw, sources = assign_headings(classes, seeds[:, :2], lane_index, config)
-    xy = compensate_centres(seeds[:, :2], lwh, yaw, geometry.ego_xy) if config.compensate_medoid else seeds[:, :2]
+    if config.heading_fit or motion is not None:
+        nearest = lane_index.query(seeds[:, :2]).yaw_rad if lane_index is not None else np.full(len(objects), np.nan)
+        yaw, sources = fit_headings(objects, classes, lwh, yaw, sources, geometry, nearest, config) if config.heading_fit else \
+            _motion_headings(objects, yaw, sources)
+    if config.centre_fit:
+        xy = np.array([anchored_centre(o.fit_xy, yaw[i], lwh[i, 0], lwh[i, 1], geometry.ego_xy) if len(o.fit_xy) else o.seed[:2]
+                       for i, o in enumerate(objects)])
+    elif config.compensate_medoid:
+        xy = compensate_centres(seeds[:, :2], lwh, yaw, geometry.ego_xy)
+    else:
+        xy = seeds[:, :2]
     return boxes_table({
         "scene": geometry.scene, "frame": geometry.frame, "timestamp": geometry.timestamp_ns,
         "class": list(classes), "score": np.asarray(scores, dtype=np.float64),
         "x": xy[:, 0], "y": xy[:, 1], "z": bottoms + lwh[:, 2] / 2,
         "length": lwh[:, 0], "width": lwh[:, 1], "height": lwh[:, 2], "yaw": yaw,
+        "vx": velocity[:, 0], "vy": velocity[:, 1],
         "source": SOURCE, "heading_source": sources, "num_points": np.array([len(g) for g in groups], dtype=np.int64),
-        "attribute": [ATTRIBUTES.get(c, "") for c in classes],
+        "attribute": [_attribute(c, o.motion.moving) for c, o in zip(classes, objects)],
     })
+
+
+def _motion_headings(objects: list[ObjectPoints], yaw: NDArray, sources: list[str]) -> tuple[NDArray, list[str]]:
+    """Without the shape fit: a moving object faces its motion (a lane heading is only flipped to it)."""
+    yaw, sources = yaw.copy(), list(sources)
+    for i, o in enumerate(objects):
+        if o.motion.moving:
+            motion_yaw = float(np.arctan2(o.motion.velocity[1], o.motion.velocity[0]))
+            if sources[i] == "lane":
+                yaw[i] = float(facing(yaw[i], motion_yaw))
+            else:
+                yaw[i], sources[i] = motion_yaw, "motion"
+    return yaw, sources
+
+
+def _attribute(cls: str, moving: bool) -> str:
+    """The nuScenes attribute of a lifted box: moving vehicles and cyclists say so."""
+    if moving and cls in MOVING_ATTRIBUTES:
+        return MOVING_ATTRIBUTES[cls]
+    return ATTRIBUTES.get(cls, "")
 
 
 def lift_frame(
@@ -186,6 +347,9 @@ def lift_frame(
     lane_index: LaneIndex | None,
     priors: ShapePriors,
     config: LiftConfig,
+    *,
+    ground: GroundConfig | None = None,
+    motion: MotionConfig | None = None,
 ) -> LiftResult:
     """Frame cuboids from the frame's masks (MASK_SCHEMA) and accumulated points.
 
@@ -196,6 +360,10 @@ def lift_frame(
         lane_index: the scene's lane index, None or empty when the scene has no map.
         priors: size table.
         config: lifting parameters and switches.
+        ground: the local ground estimate's settings (used when enabled); None: the paper's
+            lowest-point bottoms.
+        motion: per-object motion settings (used when enabled and the points carry time lags);
+            None: every object static.
 
     Returns:
         LiftResult; its boxes may be empty, with the reasons saying why.
@@ -217,6 +385,10 @@ def lift_frame(
         return LiftResult(empty_boxes(), reasons)
     classes = [str(c) for c in masks.column("class").to_pylist()]
     scores = np.asarray(masks.column("score").to_numpy(zero_copy_only=False), dtype=np.float64)
+    grid = estimate_ground(points_global, ground) if ground is not None and ground.enabled else None
+    lags = np.asarray(points_lidar[:, 4], dtype=np.float64) if np.shape(points_lidar)[1] > 4 else None
+    use_motion = motion if motion is not None and motion.enabled and lags is not None else None
     boxes = cuboids_from_point_groups(points_global, [groups[i] for i in keep], [classes[i] for i in keep],
-                                      scores[keep], geometry, lane_index, priors, config)
+                                      scores[keep], geometry, lane_index, priors, config, time_lag=lags, ground=grid,
+                                      ground_margin_m=ground.margin_m if ground is not None else 0.2, motion=use_motion)
     return LiftResult(boxes, reasons, Counter(boxes.column("heading_source").to_pylist()), np.asarray(keep, np.int64))

@@ -15,6 +15,7 @@ from assets.scenes import scene_manifest
 from cm3d_pipeline.labelstore import LabelStore
 from resources import LabelStoreIOManager, LabelStoreRoot, SensorLogStore
 from resources.labeling import LabelingSettings
+from resources.models import Segmenter
 from tests.labeling3d._helpers import exact_masks
 
 
@@ -32,7 +33,8 @@ def camera_masks(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore,
 
 def _run(logs: Path, labels: Path, instance: dg.DagsterInstance, overrides: dict) -> dg.ExecuteInProcessResult:
     resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
-                 "label_store": LabelStoreRoot(root=str(labels)), "labeling": LabelingSettings.from_overrides(overrides)}
+                 "label_store": LabelStoreRoot(root=str(labels)), "labeling": LabelingSettings.from_overrides(overrides),
+                 "segmenter": Segmenter(backend="box")}  # bev_boxes takes it for bev.backend "sam" only
     register_scene_partitions(instance, {"synth-3d": 2})
     dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-3d")
     result = dg.materialize([scene_manifest, camera_masks, *LIFTING_ASSETS], selection=[camera_masks, *LIFTING_ASSETS],

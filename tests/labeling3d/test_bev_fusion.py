@@ -90,18 +90,22 @@ def test_fusion_takes_geometry_from_the_more_confident_box() -> None:
     cm3d = _boxes(["car", "pedestrian", "car"], [0, 20, 40], [0, 0, 0], [0.1, 0, 0], [0.3, 0.5, 0.9])
     lidar = _boxes(["object"] * 3, [0.5, 40.2, -30], [0, 0, 0], [0.1 + np.pi, 0.0, 0], [0.8, 0.2, 0.99],
                    length=4.0, width=1.9, source="bev_components")
-    out = fuse_boxes(cm3d, lidar, ScoreCalibration(), FusionConfig())
+    out = fuse_boxes(cm3d, lidar, ScoreCalibration(), FusionConfig(keep_unmatched_lidar=False))
     rows = out.boxes.to_pylist()
     assert out.boxes.num_rows == 3 and out.stats["matched"] == 2 and out.stats["geometry_from_lidar"] == 1
     assert rows[0]["x"] == 0.5 and rows[0]["length"] == 4.0 and rows[0]["class"] == "car"
     assert abs(rows[0]["yaw"] - 0.1) < 1e-9 and rows[0]["heading_source"] == "fusion_lidar"  # mod-pi yaw flipped
     assert rows[2]["x"] == 40 and rows[2]["length"] == 4.5  # CM3D more confident: unchanged
     assert rows[1] == cm3d.to_pylist()[1]
-    kept = fuse_boxes(cm3d, lidar, ScoreCalibration(), FusionConfig(keep_unmatched_lidar=True))
-    assert kept.boxes.num_rows == 4 and kept.boxes.column("class").to_pylist()[-1] == "car"
+    kept = fuse_boxes(cm3d, lidar, ScoreCalibration(), FusionConfig(unmatched_lidar_class="truck"))
+    assert kept.boxes.num_rows == 4 and kept.boxes.column("class").to_pylist()[-1] == "truck"
+    assert kept.boxes.column("score").to_pylist()[-1] == pytest.approx(0.99 * FusionConfig().proposal_score_scale)
+    by_shape = fuse_boxes(cm3d, lidar, ScoreCalibration(), FusionConfig())  # a 4 x 1.9 x 1.4 box: a car
+    assert by_shape.boxes.num_rows == 4 and by_shape.boxes.column("class").to_pylist()[-1] == "car"
+    assert by_shape.boxes.column("source").to_pylist()[-1] == "lidar_proposal" and by_shape.stats["lidar_kept"] == 1
     off = fuse_boxes(cm3d, lidar, ScoreCalibration(), FusionConfig(enabled=False))
     assert off.boxes.equals(cm3d)
-    assert fuse_boxes(empty_boxes(), lidar, ScoreCalibration(), FusionConfig()).boxes.num_rows == 0
+    assert fuse_boxes(empty_boxes(), lidar, ScoreCalibration(), FusionConfig(keep_unmatched_lidar=False)).boxes.num_rows == 0
     assert fuse_boxes(cm3d, empty_boxes(), ScoreCalibration(), FusionConfig()).boxes.num_rows == 3
 
 

@@ -35,8 +35,9 @@ PRIORS = load_shape_priors("llm")
 NOISE_M = 0.05
 # Exact instance masks come straight from the instance image, not from a 2D segmenter that
 # already eroded them, so lifting erodes them itself (whatever LiftConfig's default).
-EXACT = LiftConfig(erode_masks=True)
-NO_COMP = LiftConfig(erode_masks=True, compensate_medoid=False)
+# The paper's lifting (medoid push, lane or fixed headings); the fits beyond it: test_label_quality.py.
+EXACT = LiftConfig(erode_masks=True, heading_fit=False, centre_fit=False)
+NO_COMP = LiftConfig(erode_masks=True, compensate_medoid=False, heading_fit=False, centre_fit=False)
 
 
 def test_compensation_distance_is_not_swapped() -> None:

@@ -1,0 +1,127 @@
+"""Per-object motion from the accumulated sweeps: a BEV velocity and motion-compensated points.
+
+Accumulation moves every past sweep into the keyframe frame with the ego's poses, which is right
+for the static world and smears moving objects: a car driving at 10 m/s appears 1 m behind
+itself in a sweep 0.1 s old. For one object, its keyframe-sweep points (time lag 0) and the past
+sweeps' points around it (ground removed) are rasterised in BEV, blurred by one cell, and
+cross-correlated (FFT) per sweep: C_k(s) = sum_x A(x + s) B_k(x). The velocity maximises
+sum_k C_k(v * lag_k) over a grid of velocities up to `max_speed_mps` (one cell of the oldest
+sweep apart; `max_speed_mps` per class), refined by a parabola through the neighbours of the peak. Compensation moves a
+past point p to p + v * lag (lag = t_keyframe - t_sweep), so the object's points stack up.
+An object counts as moving only when the best match beats the zero-motion match by `min_gain`,
+the speed is at least `min_speed_mps` and the peak is not on the edge of the search (a match
+with something else beyond the class's plausible speed); otherwise its velocity is 0 and its
+points stay.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from cm3d_pipeline.labeling.config import MotionConfig
+
+_LAG_EPS_S = 1e-4
+
+
+@dataclass(frozen=True)
+class ObjectMotion:
+    """An object's estimated BEV motion.
+
+    Attributes:
+        velocity: (2,) m/s in the frame of the points (lifting: global); zeros when static.
+        moving: the estimate passed the gain and speed thresholds.
+        gain: best match score / zero-motion match score (1.0 when nothing could be matched).
+    """
+
+    velocity: NDArray
+    moving: bool
+    gain: float
+
+    @classmethod
+    def static(cls) -> "ObjectMotion":
+        return cls(np.zeros(2), False, 1.0)
+
+
+def estimate_motion(now_xy: NDArray, past_xy: NDArray, past_lag_s: NDArray, config: MotionConfig,
+                    max_speed_mps: float) -> ObjectMotion:
+    """BEV velocity of an object from its keyframe points and the past points around it.
+
+    Args:
+        now_xy: (M, 2) the object's keyframe-sweep points (time lag 0), ground removed.
+        past_xy: (P, 2) points of the other sweeps near the object, ground removed.
+        past_lag_s: (P,) their time lags (t_keyframe - t_sweep, s; never 0).
+        config: raster cell and thresholds.
+        max_speed_mps: the fastest speed searched (the class's, MotionConfig.max_speed_mps).
+    """
+    now_xy = np.asarray(now_xy, dtype=np.float64).reshape(-1, 2)
+    past_xy = np.asarray(past_xy, dtype=np.float64).reshape(-1, 2)
+    lag = np.asarray(past_lag_s, dtype=np.float64).reshape(-1)
+    if len(now_xy) < config.min_points or len(past_xy) == 0 or max_speed_mps <= 0:
+        return ObjectMotion.static()
+    lags = np.unique(np.round(lag, 4))
+    lags = lags[np.abs(lags) > _LAG_EPS_S]
+    if len(lags) == 0:
+        return ObjectMotion.static()
+    cell = config.cell_m
+    centre = now_xy.mean(axis=0)
+    reach = np.abs(now_xy - centre).max() + max_speed_mps * np.abs(lags).max() + 2 * cell
+    n = int(np.ceil(2 * reach / cell)) + 1
+    a = _raster(now_xy - centre, reach, cell, n)
+    fa = np.fft.rfft2(a, s=(2 * n, 2 * n))
+    maps = []
+    for k in lags:
+        b = _raster(past_xy[np.abs(lag - k) < 5e-4] - centre, reach, cell, n)
+        maps.append(np.fft.irfft2(fa * np.conj(np.fft.rfft2(b, s=(2 * n, 2 * n))), s=(2 * n, 2 * n)))
+    step = cell / np.abs(lags).max()
+    half = int(np.ceil(max_speed_mps / step))
+    grid = np.arange(-half, half + 1) * step
+    vx, vy = np.meshgrid(grid, grid)  # rows: vy, columns: vx
+    score = _score(maps, lags, vx, vy, cell, n)
+    zero = float(_score(maps, lags, np.zeros(1), np.zeros(1), cell, n)[0])
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+    best = float(score[r, c])
+    v = np.array([grid[c] + _parabola(score[r, c - 1:c + 2]) * step if 0 < c < len(grid) - 1 else grid[c],
+                  grid[r] + _parabola(score[r - 1:r + 2, c]) * step if 0 < r < len(grid) - 1 else grid[r]])
+    gain = best / zero if zero > 0 else (np.inf if best > 0 else 1.0)
+    on_edge = r in (0, len(grid) - 1) or c in (0, len(grid) - 1)  # the peak lies beyond the plausible speeds
+    if on_edge or gain < config.min_gain or np.hypot(*v) < config.min_speed_mps:
+        return ObjectMotion(np.zeros(2), False, float(gain))
+    return ObjectMotion(v, True, float(gain))
+
+
+def compensate(points_xy: NDArray, lag_s: NDArray, velocity: NDArray) -> NDArray:
+    """(N, 2) BEV points moved to the keyframe time: p + v * lag (keyframe points unchanged)."""
+    return np.asarray(points_xy, dtype=np.float64) + np.asarray(lag_s, dtype=np.float64)[:, None] * np.asarray(velocity)[None, :2]
+
+
+def _raster(xy: NDArray, reach: float, cell: float, n: int) -> NDArray:
+    """(n, n) point counts on cells of `cell` covering [-reach, reach]^2, blurred by one cell."""
+    col = np.floor((xy[:, 0] + reach) / cell).astype(np.int64)
+    row = np.floor((xy[:, 1] + reach) / cell).astype(np.int64)
+    ok = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+    grid = np.bincount(row[ok] * n + col[ok], minlength=n * n).astype(np.float64).reshape(n, n)
+    return ndimage.gaussian_filter(np.minimum(grid, 1.0), sigma=1.0, mode="constant")
+
+
+def _score(maps: list[NDArray], lags: NDArray, vx: NDArray, vy: NDArray, cell: float, n: int) -> NDArray:
+    """sum over sweeps of C_k(v * lag_k), bilinear between cells; shapes follow vx / vy."""
+    total = np.zeros(np.shape(vx))
+    size = 2 * n
+    for corr, k in zip(maps, lags):
+        sx, sy = vx * k / cell, vy * k / cell
+        x0, y0 = np.floor(sx).astype(np.int64), np.floor(sy).astype(np.int64)
+        fx, fy = sx - x0, sy - y0
+        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+            total += w * corr[(y0 + dy) % size, (x0 + dx) % size]
+    return total
+
+
+def _parabola(values: NDArray) -> float:
+    """Offset in [-0.5, 0.5] of the vertex of the parabola through three samples around a peak."""
+    a, b, c = values
+    denom = a - 2 * b + c
+    return 0.0 if denom >= 0 else float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5))
