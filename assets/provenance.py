@@ -21,7 +21,7 @@ from resources.models import Detector2D, Segmenter
 
 PROVENANCE_TAG = "cm3d/provenance"
 
-_RUNTIME_ONLY = {"device", "batch_size", "sam_boxes_per_batch", "sam_points_per_batch"}  # change speed, not the output
+_RUNTIME_ONLY = {"device", "batch_size", "sam_boxes_per_batch", "sam_points_per_batch", "grabcut_threads"}  # change speed, not the output
 
 
 def _prompts_identity(detector: Detector2D) -> str:

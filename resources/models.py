@@ -130,6 +130,7 @@ class Segmenter(dg.ConfigurableResource):
         weights: sam model directory (or hub id where online); unused by grabcut and box.
         device: "auto" (cuda when available), "cpu", "cuda".
         grabcut_crop_px, grabcut_iterations, grabcut_margin, grabcut_min_fill: GrabCutSegmenter.
+        grabcut_threads: boxes GrabCut segments at once (0: one per core); speed only.
         sam_boxes_per_batch: boxes per SAM mask-decoder call.
         sam_points_per_batch: point prompts per SAM mask-decoder call in the SAM3D BEV backend
             (`bev.backend: sam`, which uses this resource's SAM); speed and memory, not the masks.
@@ -138,10 +139,11 @@ class Segmenter(dg.ConfigurableResource):
     backend: SegmenterName = "grabcut"
     weights: str = ""
     device: str = "auto"
-    grabcut_crop_px: int = 256
+    grabcut_crop_px: int = 80
     grabcut_iterations: int = 3
     grabcut_margin: float = 0.15
     grabcut_min_fill: float = 0.1
+    grabcut_threads: int = 0
     sam_boxes_per_batch: int = 64
     sam_points_per_batch: int = 64
 
@@ -165,7 +167,7 @@ def _grabcut(r: Segmenter) -> SegmenterBackend:
     from cm3d_pipeline.labeling.segmenters.grabcut import GrabCutSegmenter
 
     return GrabCutSegmenter(crop_px=r.grabcut_crop_px, iterations=r.grabcut_iterations, margin=r.grabcut_margin,
-                            min_fill=r.grabcut_min_fill)
+                            min_fill=r.grabcut_min_fill, threads=r.grabcut_threads)
 
 
 def _sam(r: Segmenter) -> SegmenterBackend:

@@ -65,7 +65,7 @@ def test_grabcut_masks_overlap_the_lidar_points_of_real_objects(nusc_log: Path, 
     for cam in ("CAM_FRONT", "CAM_BACK"):
         view = nusc_views[cam]
         boxes, _, tracks = visible_gt(view, ("car", "pedestrian", "truck"))
-        masks = erode_masks(GrabCutSegmenter().segment(view.image, boxes), 1)
+        masks = erode_masks(GrabCutSegmenter(crop_px=256).segment(view.image, boxes), 1)
         inside_box = box_masks(boxes, *view.image.shape[:2])
         for mask, in_box, track in zip(masks, inside_box, tracks):
             px = object_pixels(frame, view, track)
@@ -77,6 +77,15 @@ def test_grabcut_masks_overlap_the_lidar_points_of_real_objects(nusc_log: Path, 
     assert len(fractions) == 10 and min(fractions) > 0.3 and np.mean(fractions) > 0.7
 
 
+def test_grabcut_masks_do_not_depend_on_the_thread_count(nusc_views: dict[str, CameraView]) -> None:
+    view = nusc_views["CAM_FRONT"]
+    boxes, _, _ = visible_gt(view, ("car", "pedestrian", "truck", "barrier"))
+    assert len(boxes) >= 4
+    one = GrabCutSegmenter(crop_px=64, threads=1).segment(view.image, boxes)
+    for threads in (2, 3):
+        assert np.array_equal(GrabCutSegmenter(crop_px=64, threads=threads).segment(view.image, boxes), one)
+
+
 def test_a_frame_without_detections_gives_an_empty_mask_table(tmp_path: Path) -> None:
     from cm3d_pipeline.labeling.segmenters import segment_keyframes
     from tests.tiny_logs import write_tiny_log
@@ -84,3 +93,17 @@ def test_a_frame_without_detections_gives_an_empty_mask_table(tmp_path: Path) ->
     with SceneLog(write_tiny_log(tmp_path / "t.mcap")) as log:
         out = segment_keyframes(log, {0: detections_table([], [], "coco-ssd")}, GrabCutSegmenter())
     assert out[0].num_rows == 0 and out[0].schema == MASK_SCHEMA
+
+
+def test_inscribed_ellipse_on_the_box_window_equals_the_full_image_formula() -> None:
+    from cm3d_pipeline.labeling.segmenters.grabcut import inscribed_ellipse
+
+    rng = np.random.default_rng(0)
+    ys, xs = np.ogrid[:150, :180]
+    for _ in range(300):  # boxes inside, across the border and outside the image
+        x1, y1 = rng.uniform(-150, 250, 2)
+        box = np.array([x1, y1, x1 + rng.uniform(0, 120), y1 + rng.uniform(0, 90)])
+        cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        ax, ay = max((box[2] - box[0]) / 2, 0.5), max((box[3] - box[1]) / 2, 0.5)
+        full = ((xs + 0.5 - cx) / ax) ** 2 + ((ys + 0.5 - cy) / ay) ** 2 <= 1.0
+        assert np.array_equal(inscribed_ellipse(box, 150, 180), full)
