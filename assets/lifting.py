@@ -122,7 +122,7 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
                 reasons.update([result.reason] if result.reason else [])
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
                                  "backend": backend or cfg.backend, "reasons": dg.MetadataValue.json(dict(reasons))})
-    return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling}))
+    return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling, "segmenter": segmenter}))
 
 
 @frame_asset(GROUP, code_version="4", deps=["fusion_calibration"])

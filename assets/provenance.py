@@ -51,8 +51,9 @@ def segmenter_identity(segmenter: Segmenter) -> dict[str, Any]:
     return fields
 
 
-SECTIONS = {"lidar_sweeps": "sweeps", "frame_cuboids": "lift", "nms_cuboids": "nms", "bev_boxes": "bev",
-            "fused_pseudo_labels": "fusion"}
+# The LabelingConfig sections each 3D stage reads.
+SECTIONS = {"lidar_sweeps": ("sweeps",), "frame_cuboids": ("lift", "ground", "motion"), "nms_cuboids": ("nms",),
+            "bev_boxes": ("bev",), "fused_pseudo_labels": ("fusion",)}
 
 
 def stage_settings(asset: str, resources: dict[str, Any]) -> dict[str, Any]:
@@ -67,7 +68,13 @@ def stage_settings(asset: str, resources: dict[str, Any]) -> dict[str, Any]:
         return {"segmenter": segmenter_identity(resources.get("segmenter") or Segmenter())}
     if asset in SECTIONS:
         labeling: LabelingSettings = resources.get("labeling") or LabelingSettings()
-        return {SECTIONS[asset]: labeling.config().to_dict()[SECTIONS[asset]]}
+        config = labeling.config().to_dict()
+        settings: dict[str, Any] = {name: config[name] for name in SECTIONS[asset]}
+        if asset == "bev_boxes" and config["bev"]["backend"] == "sam":  # SAM3D: the model's weights too
+            settings["segmenter"] = segmenter_identity(resources.get("segmenter") or Segmenter())
+        if asset == "fused_pseudo_labels":  # the proposals are classed by the shape priors
+            settings["shape_priors"] = config["lift"]["shape_priors"]
+        return settings
     return {}
 
 

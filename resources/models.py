@@ -1,8 +1,10 @@
 """Model resources of the 2D stage: the detector and the segmenter, each chosen by `backend`.
 
-Each resource builds its backend (a plain class in cm3d_pipeline.labeling) once per run, when
-the run starts (`setup_for_execution`), so missing extras, missing weights and bad settings fail
-before any frame is processed, and models load once per run. The backend is picked by one
+Each resource builds its backend (a plain class in cm3d_pipeline.labeling) once per step, when
+the step starts (`setup_for_execution`), so missing extras, missing weights and bad settings fail
+before any frame is processed, and models load once per step. The SAM segmenter checks its extra
+and weights directory at step start and loads the weights on first use, because bev_boxes takes
+the segmenter resource but needs the model only for the SAM3D backend. The backend is picked by one
 explicit dict per resource (DETECTOR_BUILDERS, SEGMENTER_BUILDERS).
 """
 
@@ -154,10 +156,18 @@ class Segmenter(dg.ConfigurableResource):
         return SEGMENTER_BUILDERS[self.backend](self)
 
     def setup_for_execution(self, context: dg.InitResourceContext) -> None:
-        self._model = self.build()
+        # bev_boxes takes this resource but uses it only for bev.backend "sam": check the extra
+        # and the weights directory when the step starts, load the weights on first use.
+        if self.backend == "sam":
+            from cm3d_pipeline.labeling.detectors.hf_loading import require_transformers, resolve_weights
+
+            require_transformers("the sam segmenter backend")
+            resolve_weights("sam", self.weights)
+        else:
+            self._model = self.build()
 
     def get(self) -> SegmenterBackend:
-        """The run's backend (built once per run; built on first use outside a run)."""
+        """The run's backend (built once per step on first use; SAM weights load only then)."""
         if self._model is None:
             self._model = self.build()
         return self._model

@@ -222,3 +222,25 @@ def test_ablation_rows_add_each_switch_beyond_the_paper() -> None:
     assert not (paper.ground.enabled or paper.motion.enabled or paper.lift.heading_fit or paper.lift.centre_fit
                 or paper.fusion.keep_unmatched_lidar)
     assert rows["+lidar_proposals"] == LabelingConfig()  # the last row is the defaults
+
+
+def test_the_new_switches_enter_the_provenance_of_the_stages_that_read_them(tmp_path: Path) -> None:
+    from assets.provenance import stage_provenance
+    from resources.labeling import LabelingSettings
+    from resources.models import Segmenter
+
+    def digest(asset: str, overrides: dict, segmenter: Segmenter | None = None) -> str:
+        return stage_provenance(asset, {"labeling": LabelingSettings.from_overrides(overrides), "segmenter": segmenter or Segmenter()})
+
+    for switch in ("ground.enabled", "motion.enabled", "lift.heading_fit", "lift.centre_fit"):
+        assert digest("frame_cuboids", {switch: False}) != digest("frame_cuboids", {})  # relabel_schedule sees the change
+        assert digest("nms_cuboids", {switch: False}) == digest("nms_cuboids", {})
+    assert digest("fused_pseudo_labels", {"fusion.keep_unmatched_lidar": False}) != digest("fused_pseudo_labels", {})
+    assert digest("fused_pseudo_labels", {"lift.shape_priors": "dataset_mean"}) != digest("fused_pseudo_labels", {})
+    # bev_boxes depends on the SAM weights only with the SAM3D backend.
+    a, b = tmp_path / "sam-a", tmp_path / "sam-b"
+    a.mkdir(), b.mkdir()
+    (b / "config.json").write_text("{}")
+    sam = {"bev.backend": "sam"}
+    assert digest("bev_boxes", sam, Segmenter(backend="sam", weights=str(a))) != digest("bev_boxes", sam, Segmenter(backend="sam", weights=str(b)))
+    assert digest("bev_boxes", {}, Segmenter(backend="sam", weights=str(a))) == digest("bev_boxes", {}, Segmenter())

@@ -133,6 +133,17 @@ def test_the_resource_builds_the_point_prompt_segmenter(sam_dir: Path) -> None:
     assert isinstance(model, SamSegmenter) and model.points_per_batch == 5 and model.boxes_per_batch == 64
 
 
+def test_the_sam_resource_checks_at_step_start_and_loads_on_first_use(sam_dir: Path, tmp_path: Path) -> None:
+    from cm3d_pipeline.labeling.detectors.errors import ModelWeightsError
+
+    resource = Segmenter(backend="sam", weights=str(sam_dir), device="cpu")
+    resource.setup_for_execution(dg.build_init_resource_context())
+    assert resource._model is None  # a bev_boxes step with the components backend never loads SAM
+    assert isinstance(resource.get(), SamSegmenter)
+    with pytest.raises(ModelWeightsError):  # a missing weights directory still fails before any frame
+        Segmenter(backend="sam", weights=str(tmp_path / "nowhere")).setup_for_execution(dg.build_init_resource_context())
+
+
 def _scene_points() -> np.ndarray:
     """Flat ground at z = -1.8 plus a 14 x 6 x 1.5 m block at (10, 5), LiDAR frame: it covers the
     prompts at (5, 5) and (15, 5) m of the 6 x 6 grid (every 10 m from -25 m)."""
