@@ -170,7 +170,7 @@ def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPo
     """Seed, bottom, fit points and motion of one object from its masked points (N, 3), global.
 
     Ground points (below ground + margin) are dropped first unless that leaves none. With
-    motion on, the keyframe points near their medoid (mask leakage onto the background left
+    motion on, the keyframe points near their median (mask leakage onto the background left
     out) are matched to the past sweeps, and the past points are moved to the keyframe time
     before the medoid.
     """
@@ -184,8 +184,9 @@ def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPo
     max_speed = motion_config.max_speed_mps.get(cls, 0.0) if motion_config is not None else 0.0
     if max_speed > 0 and lag is not None and past is not None:
         now = p[np.abs(lag) < 1e-4]
-        if len(now):
-            now = _near(now, _medoid(now, config), radius)
+        if len(now):  # the object's keyframe points: those near their per-axis median (cheaper than a medoid)
+            now = _near(now, np.median(now, axis=0), radius)
+        if len(now) >= motion_config.min_points:
             motion = estimate_motion(now[:, :2], *past.near(now[:, :2].mean(axis=0), radius + max_speed * past.max_lag_s),
                                      motion_config, max_speed)
         if motion.moving:
