@@ -68,7 +68,7 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
             for key, index in frames:
                 masks = camera_masks.get(key, MASK_SCHEMA.empty_table())
                 points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
-                result = lift_frame(masks, points, FrameGeometry.from_keyframe(log.keyframe(index)), lanes, priors, cfg.lift,
+                result = lift_frame(masks, points, FrameGeometry.from_log(log, index), lanes, priors, cfg.lift,
                                     ground=cfg.ground, motion=cfg.motion)
                 out[key] = result.boxes
                 reasons.update(result.reasons)
@@ -115,7 +115,7 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
-                geo = FrameGeometry.from_keyframe(log.keyframe(index))
+                geo = FrameGeometry.from_log(log, index)
                 result = make_bev_boxes(lidar_sweeps.get(key, np.zeros((0, 5), np.float32)), geo.T_global_from_lidar, cfg,
                                         segmenter=model, scene=scene, frame=index, timestamp_ns=geo.timestamp_ns)
                 out[key], backend = result.boxes, result.backend

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -30,6 +31,9 @@ from cm3d_pipeline.labeling.motion import ObjectMotion, compensate, estimate_mot
 from cm3d_pipeline.labeling.priors import ShapePriors
 from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, facing, lshape_axes
 from cm3d_pipeline.sensors.records import CameraInfo, Keyframe
+
+if TYPE_CHECKING:
+    from cm3d_pipeline.sensors.reader import SceneLog
 
 ATTRIBUTES = {
     "car": "vehicle.stopped", "truck": "vehicle.stopped", "bus": "vehicle.stopped", "trailer": "vehicle.stopped",
@@ -69,6 +73,14 @@ class FrameGeometry:
         T = T_ego @ np.asarray(keyframe.T_ego_from_lidar)
         return cls(keyframe.scene, keyframe.index, keyframe.timestamp_ns, dict(keyframe.cameras),
                    dict(keyframe.T_global_from_ego_at_camera), T, yaw_of_transform(T_ego))
+
+    @classmethod
+    def from_log(cls, log: "SceneLog", index: int) -> "FrameGeometry":
+        """The same as from_keyframe(log.keyframe(index)), reading only the keyframe's poses."""
+        T_ego, at_camera = log.keyframe_poses(index)
+        T = np.asarray(T_ego) @ np.asarray(log.T_ego_from_lidar)
+        return cls(log.scene, index, log.info.keyframes[index].lidar_timestamp_ns, dict(log.cameras), at_camera, T,
+                   yaw_of_transform(T_ego))
 
     @property
     def ego_xy(self) -> NDArray:

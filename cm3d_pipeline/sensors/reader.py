@@ -273,6 +273,29 @@ class SceneLog:
             frame.annotations = self._parse_annotations(msg, index, ref.lidar_timestamp_ns)
         return frame
 
+    def keyframe_poses(self, index: int) -> tuple[NDArray, dict[str, NDArray]]:
+        """The ego poses of keyframe `index` alone: at its LiDAR time and at each of its images' times.
+
+        Reads only the pose topic, for stages that need a keyframe's geometry but not its
+        points or images (about a quarter of `keyframe`'s cost at nuScenes size).
+
+        Returns:
+            (T_global_from_ego at the LiDAR timestamp, {camera: T_global_from_ego at its image time}).
+
+        Raises:
+            SensorLogError: index out of range, or a pose is missing.
+        """
+        if not 0 <= index < self.num_keyframes:
+            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
+        ref = self.info.keyframes[index]
+        cams = {c: t for c, t in ref.camera_timestamps_ns.items() if t is not None}
+        times = {ref.lidar_timestamp_ns, *cams.values()}
+        poses: dict[int, NDArray] = {}
+        for _, t, msg in self._messages([topics.TF], min(times), max(times) + 1):
+            if t in times and msg.parent_frame_id == topics.MAP_FRAME and msg.child_frame_id == topics.EGO_FRAME:
+                poses[t] = _transform(msg)
+        return self._pose(poses, ref.lidar_timestamp_ns), {c: self._pose(poses, t) for c, t in cams.items()}
+
     def sweeps(self, index: int, num_sweeps: int, direction: SweepDirection = "past") -> list[LidarSweep]:
         """The keyframe's sweep plus up to num_sweeps - 1 neighbours (past or future), nearest first.
 

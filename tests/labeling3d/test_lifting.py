@@ -228,3 +228,23 @@ def test_masks_at_a_smaller_image_size_select_the_same_points(lifted) -> None:
     b = lift_frame(scaled, pts.astype(np.float32), geometry, None, PRIORS, cfg).boxes
     assert a.num_rows == b.num_rows == 1
     assert abs(a.column("num_points")[0].as_py() - b.column("num_points")[0].as_py()) <= 0.2 * a.column("num_points")[0].as_py()
+
+
+def test_frame_geometry_from_the_poses_alone_equals_the_full_keyframe_read(synth_log: Path, nusc_sample_dir: Path,
+                                                                           tmp_path: Path) -> None:
+    from cm3d_pipeline.importers.nusc_sample import import_nusc_sample
+    from cm3d_pipeline.errors import SensorLogError
+
+    real = Path(import_nusc_sample(nusc_sample_dir, tmp_path)[0].path)  # cameras at their own times
+    for path in (synth_log, real):
+        with SceneLog(path) as log:
+            for k in range(log.num_keyframes):
+                full, light = FrameGeometry.from_keyframe(log.keyframe(k)), FrameGeometry.from_log(log, k)
+                assert (light.scene, light.frame, light.timestamp_ns, light.ego_yaw_rad) == (full.scene, full.frame, full.timestamp_ns, full.ego_yaw_rad)
+                np.testing.assert_array_equal(light.T_global_from_lidar, full.T_global_from_lidar)
+                assert light.T_global_from_ego_at_camera.keys() == full.T_global_from_ego_at_camera.keys()
+                for cam, T in full.T_global_from_ego_at_camera.items():
+                    np.testing.assert_array_equal(light.T_global_from_ego_at_camera[cam], T)
+                assert light.cameras == full.cameras
+            with pytest.raises(SensorLogError, match="does not exist"):
+                log.keyframe_poses(log.num_keyframes)
