@@ -18,6 +18,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
+from cm3d_pipeline.geometry import wrap_angle
 
 BOX_SCHEMA = pa.schema(
     [
@@ -52,24 +53,33 @@ def barriers_from_nuscenes(classes: list[str] | NDArray, length: NDArray, width:
 
     The same rectangle: length and width swap and the yaw turns by -pi/2. Other boxes are unchanged.
     """
-    length, width, yaw = (np.array(a, dtype=np.float64, copy=True).reshape(-1) for a in (length, width, yaw))
-    turn = (np.asarray(classes, dtype=object) == BARRIER) & (length < width) if len(length) else np.zeros(0, bool)
-    length[turn], width[turn] = width[turn].copy(), length[turn].copy()
-    yaw[turn] = _wrap(yaw[turn] - np.pi / 2)
-    return length, width, yaw
+    return _turn_barriers(classes, length, width, yaw, nuscenes_way=True)
 
 
 def barriers_to_nuscenes(classes: list[str] | NDArray, length: NDArray, width: NDArray, yaw: NDArray) -> tuple[NDArray, NDArray, NDArray]:
     """Inverse of barriers_from_nuscenes: barriers with length > width written the nuScenes way round."""
+    return _turn_barriers(classes, length, width, yaw, nuscenes_way=False)
+
+
+def _turn_barriers(classes: list[str] | NDArray, length: NDArray, width: NDArray, yaw: NDArray, *,
+                   nuscenes_way: bool) -> tuple[NDArray, NDArray, NDArray]:
+    """Copies of (length, width, yaw) with the barriers that are the given way round turned a quarter
+    (nuscenes_way: those with length < width, turned by -pi/2; else those with length > width, by +pi/2)."""
     length, width, yaw = (np.array(a, dtype=np.float64, copy=True).reshape(-1) for a in (length, width, yaw))
-    turn = (np.asarray(classes, dtype=object) == BARRIER) & (length > width) if len(length) else np.zeros(0, bool)
+    if not len(length):
+        return length, width, yaw
+    turn = (np.asarray(classes, dtype=object) == BARRIER) & ((length < width) if nuscenes_way else (length > width))
     length[turn], width[turn] = width[turn].copy(), length[turn].copy()
-    yaw[turn] = _wrap(yaw[turn] + np.pi / 2)
+    yaw[turn] = wrap_angle(yaw[turn] + (-np.pi / 2 if nuscenes_way else np.pi / 2))
     return length, width, yaw
 
 
-def _wrap(angle: NDArray) -> NDArray:
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+def with_columns(boxes: pa.Table, columns: dict[str, object]) -> pa.Table:
+    """The table with the named columns replaced by `columns` values, each kept at its schema type."""
+    for name, values in columns.items():
+        index = boxes.schema.get_field_index(name)
+        boxes = boxes.set_column(index, name, pa.array(values, boxes.schema.field(index).type))
+    return boxes
 
 
 def empty_boxes() -> pa.Table:

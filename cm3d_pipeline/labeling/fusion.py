@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from cm3d_pipeline.atomic import atomic_write_json
+from cm3d_pipeline.boxes import with_columns
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.iou import bev_iou_matrix
 from cm3d_pipeline.geometry import wrap_angle
@@ -184,9 +185,7 @@ def fuse_boxes(cm3d: pa.Table, lidar: pa.Table, calibration: ScoreCalibration, c
         flip = np.abs(wrap_angle(ly - cy)) > np.pi / 2
         cols["yaw"][take[:, 0]] = wrap_angle(ly + np.where(flip, np.pi, 0.0))
         cols["heading_source"][take[:, 0]] = "fusion_lidar"
-    out = cm3d
-    for name, values in cols.items():
-        out = out.set_column(out.schema.get_field_index(name), name, pa.array(values, out.schema.field(name).type))
+    out = with_columns(cm3d, cols)
     unmatched = np.setdiff1d(np.arange(lidar.num_rows), pairs[:, 1])
     kept = 0
     if config.keep_unmatched_lidar and len(unmatched):
@@ -203,8 +202,7 @@ def unmatched_lidar_labels(extra: pa.Table, scores: NDArray, config: FusionConfi
     if config.unmatched_lidar_class == BY_SHAPE:
         return proposals_from_lidar(extra, scores, priors or load_shape_priors(), max_size_error=config.proposal_max_size_error,
                                     score_scale=config.proposal_score_scale)
-    extra = extra.set_column(extra.schema.get_field_index("class"), "class", pa.array([config.unmatched_lidar_class] * extra.num_rows))
-    return extra.set_column(extra.schema.get_field_index("score"), "score", pa.array(scores * config.proposal_score_scale))
+    return with_columns(extra, {"class": [config.unmatched_lidar_class] * extra.num_rows, "score": scores * config.proposal_score_scale})
 
 
 def lidar_only_labels(lidar: pa.Table, calibration: ScoreCalibration) -> FusionResult:
@@ -216,5 +214,5 @@ def lidar_only_labels(lidar: pa.Table, calibration: ScoreCalibration) -> FusionR
     out = lidar
     if lidar.num_rows:
         scores = calibration.apply(lidar.column("score").to_numpy())
-        out = lidar.set_column(lidar.schema.get_field_index("score"), "score", pa.array(scores, lidar.schema.field("score").type))
+        out = with_columns(lidar, {"score": scores})
     return FusionResult(out, {"lidar": lidar.num_rows, "lidar_only_frames": 1, "lidar_only_boxes": lidar.num_rows})

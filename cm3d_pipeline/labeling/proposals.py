@@ -15,6 +15,7 @@ import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
+from cm3d_pipeline.boxes import with_columns
 from cm3d_pipeline.labeling.priors import ShapePriors
 
 PROPOSAL_SOURCE = "lidar_proposal"
@@ -47,9 +48,6 @@ def proposals_from_lidar(boxes: pa.Table, scores: NDArray, priors: ShapePriors, 
     lwh = np.stack([boxes.column(c).to_numpy() for c in ("length", "width", "height")], 1)
     classes, error = classify_by_shape(lwh, priors)
     keep = np.flatnonzero(error <= max_size_error)
-    out = boxes.take(pa.array(keep))
-    for name, values in (("class", [classes[i] for i in keep]), ("score", np.asarray(scores)[keep] * score_scale),
-                         ("source", [PROPOSAL_SOURCE] * len(keep))):
-        idx = out.schema.get_field_index(name)
-        out = out.set_column(idx, name, pa.array(values, out.schema.field(name).type))
-    return out
+    return with_columns(boxes.take(pa.array(keep)), {"class": [classes[i] for i in keep],
+                                                     "score": np.asarray(scores)[keep] * score_scale,
+                                                     "source": [PROPOSAL_SOURCE] * len(keep)})
