@@ -39,12 +39,14 @@ class GroundGrid:
         cell_m: cell size, metres.
         heights: (H, W) ground height per cell (row = y, column = x), metres.
         measured: (H, W) bool, True where the height came from the cell's own points.
+        margin_m: points lower than ground + margin are ground (GroundConfig.margin_m).
     """
 
     origin_xy: NDArray
     cell_m: float
     heights: NDArray
     measured: NDArray
+    margin_m: float
 
     def height_at(self, xy: NDArray) -> NDArray:
         """(B,) ground height under each (B, 2) point; points outside the grid take the nearest edge cell."""
@@ -58,6 +60,10 @@ class GroundGrid:
         """(N,) height of each (N, >=3) point above the ground under it, metres."""
         pts = np.asarray(points, dtype=np.float64)
         return pts[:, 2] - self.height_at(pts[:, :2])
+
+    def off_ground(self, points: NDArray) -> NDArray:
+        """(N,) bool: the point is at least `margin_m` above the ground under it (not ground)."""
+        return self.above_ground(points) >= self.margin_m
 
     @property
     def measured_fraction(self) -> float:
@@ -92,7 +98,7 @@ def estimate_ground(points: NDArray, config: GroundConfig) -> GroundGrid | None:
     if not measured.any():
         return None
     heights = _fill_nearest(low, measured)
-    return GroundGrid(origin, config.cell_m, heights.reshape(side, side), measured.reshape(side, side))
+    return GroundGrid(origin, config.cell_m, heights.reshape(side, side), measured.reshape(side, side), config.margin_m)
 
 
 def _cell_quantile(cell: NDArray, z: NDArray, q: float, num_cells: int) -> NDArray:

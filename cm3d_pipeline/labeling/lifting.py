@@ -177,8 +177,7 @@ class ObjectPoints:
 
 
 def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPoints | None", lwh: NDArray,
-                   ground: GroundGrid | None, motion_config: MotionConfig | None, config: LiftConfig,
-                   ground_margin_m: float) -> ObjectPoints:
+                   ground: GroundGrid | None, motion_config: MotionConfig | None, config: LiftConfig) -> ObjectPoints:
     """Seed, bottom, fit points and motion of one object from its masked points (N, 3), global.
 
     Ground points (below ground + margin) are dropped first unless that leaves none. With
@@ -188,7 +187,7 @@ def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPo
     """
     p = points
     if ground is not None:
-        keep = ground.above_ground(p) >= ground_margin_m
+        keep = ground.off_ground(p)
         if keep.any():
             p, lag = p[keep], (lag[keep] if lag is not None else None)
     radius = float(np.hypot(lwh[0], lwh[1])) / 2 + config.fit_radius_m
@@ -221,10 +220,10 @@ def _near(p: NDArray, centre: NDArray, radius: float) -> NDArray:
 class PastPoints:
     """The non-ground points of the other sweeps (time lag != 0), sorted by x for radius queries."""
 
-    def __init__(self, points_global: NDArray, lag: NDArray, ground: GroundGrid | None, ground_margin_m: float) -> None:
+    def __init__(self, points_global: NDArray, lag: NDArray, ground: GroundGrid | None) -> None:
         past = np.abs(lag) >= 1e-4
         if ground is not None:
-            past &= ground.above_ground(points_global) >= ground_margin_m
+            past &= ground.off_ground(points_global)
         order = np.argsort(points_global[past, 0], kind="stable")
         self.xy = points_global[past, :2][order]
         self.lag = lag[past][order]
@@ -281,7 +280,6 @@ def cuboids_from_point_groups(
     *,
     time_lag: NDArray | None = None,
     ground: GroundGrid | None = None,
-    ground_margin_m: float = 0.2,
     motion: MotionConfig | None = None,
 ) -> pa.Table:
     """One cuboid per non-empty point group (the group-to-box half of lifting).
@@ -292,8 +290,8 @@ def cuboids_from_point_groups(
         classes, scores: per object, the class and the 2D score.
         lane_index: the scene's lane index, or None when the scene has no map.
         time_lag: (N,) time lag of each point (lidar_sweeps column 4); needed by motion.
-        ground: the frame's ground grid (global frame), None for the paper's lowest-point bottoms.
-        ground_margin_m: points this close to the ground are ground.
+        ground: the frame's ground grid (global frame; points within its margin are ground), None
+            for the paper's lowest-point bottoms.
         motion: motion estimation settings, None to leave every object static.
 
     Returns:
@@ -304,17 +302,18 @@ def cuboids_from_point_groups(
     pts = np.asarray(points_global, dtype=np.float64)[:, :3]
     lag = None if time_lag is None else np.asarray(time_lag, dtype=np.float64)
     lwh = priors.lwh(classes)
-    past = PastPoints(pts, lag, ground, ground_margin_m) if motion is not None and lag is not None else None
-    objects = [measure_object(classes[i], pts[g], None if lag is None else lag[g], past, lwh[i], ground, motion, config, ground_margin_m)
+    past = PastPoints(pts, lag, ground) if motion is not None and lag is not None else None
+    objects = [measure_object(classes[i], pts[g], None if lag is None else lag[g], past, lwh[i], ground, motion, config)
                for i, g in enumerate(groups)]
     seeds = np.array([o.seed for o in objects])
     bottoms = np.array([o.bottom for o in objects])
     velocity = np.array([o.motion.velocity for o in objects])
     yaw, sources = assign_headings(classes, seeds[:, :2], lane_index, config)
-    if config.heading_fit or motion is not None:
+    if config.heading_fit:
         nearest = lane_index.query(seeds[:, :2]).yaw_rad if lane_index is not None else np.full(len(objects), np.nan)
-        yaw, sources = fit_headings(objects, classes, lwh, yaw, sources, geometry, nearest, config) if config.heading_fit else \
-            _motion_headings(objects, yaw, sources)
+        yaw, sources = fit_headings(objects, classes, lwh, yaw, sources, geometry, nearest, config)
+    elif motion is not None:
+        yaw, sources = _motion_headings(objects, yaw, sources)
     if config.centre_fit:
         xy = np.array([anchored_centre(o.fit_xy, yaw[i], lwh[i, 0], lwh[i, 1], geometry.ego_xy) if len(o.fit_xy) else o.seed[:2]
                        for i, o in enumerate(objects)])
@@ -403,5 +402,5 @@ def lift_frame(
     use_motion = motion if motion is not None and motion.enabled and lags is not None else None
     boxes = cuboids_from_point_groups(points_global, [groups[i] for i in keep], [classes[i] for i in keep],
                                       scores[keep], geometry, lane_index, priors, config, time_lag=lags, ground=grid,
-                                      ground_margin_m=ground.margin_m if ground is not None else 0.2, motion=use_motion)
+                                      motion=use_motion)
     return LiftResult(boxes, reasons, Counter(boxes.column("heading_source").to_pylist()), np.asarray(keep, np.int64))
