@@ -79,7 +79,7 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
         "heading_sources": dg.MetadataValue.json(dict(sources)), "reasons": dg.MetadataValue.json(dict(reasons)),
         "moving_boxes": sum(int(np.count_nonzero(np.hypot(t.column("vx").to_numpy(), t.column("vy").to_numpy()) > 0)) for t in out.values()),
         "shape_priors": priors.name,
-        "config": dg.MetadataValue.json({"lift": cfg.to_dict()["lift"], "ground": cfg.to_dict()["ground"], "motion": cfg.to_dict()["motion"]}),
+        "config": dg.MetadataValue.json({k: v for k, v in cfg.to_dict().items() if k in ("lift", "ground", "motion")}),
     })
     return versioned_output(context, out, stage_settings("frame_cuboids", {"labeling": labeling}))
 
@@ -137,11 +137,12 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSet
     else left as they are: a refit marks this stage stale. Unmatched LiDAR-only boxes are kept
     as proposals classed by shape (`fusion.keep_unmatched_lidar`).
     """
-    cfg = labeling.config().fusion
+    config = labeling.config()
+    cfg = config.fusion
     artifact = label_store.store.find("fusion_calibration") if cfg.use_calibration else None
     calibration = load_calibration(artifact) if artifact is not None else ScoreCalibration()
     lidar_only = _lidar_only_keys(context, scene_manifest) if cfg.label_lidar_only_frames else set()
-    priors = load_shape_priors(labeling.config().lift.shape_priors)
+    priors = load_shape_priors(config.lift.shape_priors)
     out: dict[str, pa.Table] = {}
     stats: Counter = Counter()
     for key, boxes in nms_cuboids.items():
