@@ -11,33 +11,19 @@ import pytest
 
 from cm3d_pipeline.boxes import points_in_boxes
 from cm3d_pipeline.geometry import wrap_angle
-from cm3d_pipeline.labeling.accumulate import accumulate_sweeps, lidar_to_global
+from cm3d_pipeline.labeling.accumulate import lidar_to_global
 from cm3d_pipeline.labeling.bev import bev_boxes
 from cm3d_pipeline.labeling.config import GroundConfig, LabelingConfig, MotionConfig, ablation_configs
 from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, match_bev
 from cm3d_pipeline.labeling.ground import estimate_ground
-from cm3d_pipeline.labeling.lanes import LaneIndex
-from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame
+from cm3d_pipeline.labeling.lifting import lift_frame
 from cm3d_pipeline.labeling.motion import compensate, estimate_motion
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, lshape_axes
-from cm3d_pipeline.sensors.reader import SceneLog
-from tests.labeling3d._helpers import exact_masks
 
 PRIORS = load_shape_priors("llm")
 VEHICLES = ("car", "truck", "bus", "trailer", "construction_vehicle")
 CONFIG = LabelingConfig()
-
-
-@pytest.fixture(scope="module")
-def frame_data(synth_log: Path):
-    """Keyframe 1 of the synthetic log: frame, exact masks, 3 accumulated sweeps, geometry, lanes."""
-    with SceneLog(synth_log) as log:
-        frame = log.keyframe(1)
-        masks = exact_masks(log, frame)
-        points = accumulate_sweeps(log.sweeps(1, 3, "past"), frame.T_ego_from_lidar)
-        lanes = LaneIndex.build(log.lanes)
-    return frame, masks, points, FrameGeometry.from_keyframe(frame), lanes
 
 
 def _gt_arrays(gt: pa.Table):

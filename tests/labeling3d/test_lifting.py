@@ -61,14 +61,9 @@ def test_compensation_recovers_centre_of_car_seen_from_behind() -> None:
 
 
 @pytest.fixture(scope="module")
-def lifted(synth_log: Path):
+def lifted(frame_data):
     """Keyframe 1 lifted with and without compensation, plus its GT and masks."""
-    with SceneLog(synth_log) as log:
-        frame = log.keyframe(1)
-        masks = exact_masks(log, frame)
-        points = accumulate_sweeps(log.sweeps(1, 3, "past"), frame.T_ego_from_lidar)
-        index = LaneIndex.build(log.lanes)
-    geometry = FrameGeometry.from_keyframe(frame)
+    frame, masks, points, geometry, index = frame_data
     on = lift_frame(masks, points, geometry, index, PRIORS, EXACT)
     off = lift_frame(masks, points, geometry, index, PRIORS, NO_COMP)
     single = lift_frame(masks, points[points[:, 4] == 0], geometry, index, PRIORS, NO_COMP)
