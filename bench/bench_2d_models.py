@@ -42,10 +42,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_results  # noqa: E402
+from tests.labeling2d import _tiny_models as tiny_models  # noqa: E402
 from cm3d_pipeline.labeling.detectors import CameraView  # noqa: E402
 from cm3d_pipeline.labeling.detectors.base import resize_for_detection  # noqa: E402
 from cm3d_pipeline.labeling.detectors.hf_loading import inference_autocast  # noqa: E402
-from cm3d_pipeline.labeling.detectors.prompts import load_prompt_table  # noqa: E402
 from cm3d_pipeline.sensors.records import CameraInfo  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-scene0061-kf0"
@@ -65,86 +65,50 @@ DESCRIPTION = {
 # Building random-weight models as users' weights directories
 
 
-def _prompt_words() -> list[str]:
-    words = sorted({w for p in load_prompt_table().phrases for w in p.split()})
-    return ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "."] + words
-
-
-def _build_grounding_dino(out: Path, tiny: bool, device: str) -> None:
+def _build_grounding_dino(out: Path, device: str) -> None:
     """GroundingDINO-T: the config of IDEA-Research/grounding-dino-tiny (= GroundingDinoConfig defaults:
     Swin-T backbone, BERT-base text encoder, vocab 30522). The tokenizer is a word-level BERT
     tokenizer over the prompt words (one token per word, as bert-base-uncased gives for these words)."""
     import torch
-    from transformers import (BertConfig, BertTokenizerFast, GroundingDinoConfig, GroundingDinoForObjectDetection,
-                              GroundingDinoImageProcessor, GroundingDinoProcessor, SwinConfig)
+    from transformers import (BertConfig, GroundingDinoConfig, GroundingDinoForObjectDetection, GroundingDinoImageProcessor,
+                              GroundingDinoProcessor, SwinConfig)
 
-    words = _prompt_words()
-    tokenizer = BertTokenizerFast(vocab={w: i for i, w in enumerate(words)})
-    if tiny:
-        backbone = SwinConfig(embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1], window_size=7,
-                              out_features=["stage2", "stage3", "stage4"])
-        text = BertConfig(vocab_size=len(words), hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                          intermediate_size=64, max_position_embeddings=256)
-        config = GroundingDinoConfig(backbone_config=backbone, text_config=text, d_model=32, encoder_layers=1, decoder_layers=2,
-                                     encoder_ffn_dim=64, decoder_ffn_dim=64, encoder_attention_heads=2, decoder_attention_heads=2,
-                                     num_queries=30, encoder_n_points=2, decoder_n_points=2)
-        image_processor = GroundingDinoImageProcessor(size={"shortest_edge": 128, "longest_edge": 256})
-    else:
-        backbone = SwinConfig(embed_dim=96, depths=[2, 2, 6, 2], num_heads=[3, 6, 12, 24], window_size=7, patch_size=4,
-                              mlp_ratio=4.0, out_features=["stage2", "stage3", "stage4"])
-        text = BertConfig(vocab_size=30522, hidden_size=768, num_hidden_layers=12, num_attention_heads=12, intermediate_size=3072,
-                          max_position_embeddings=512, type_vocab_size=2)
-        config = GroundingDinoConfig(backbone_config=backbone, text_config=text, d_model=256, num_queries=900, max_text_len=256,
-                                     encoder_layers=6, decoder_layers=6, encoder_ffn_dim=2048, decoder_ffn_dim=2048,
-                                     encoder_attention_heads=8, decoder_attention_heads=8, encoder_n_points=4, decoder_n_points=4,
-                                     num_feature_levels=4, two_stage=True)
-        image_processor = GroundingDinoImageProcessor(size={"shortest_edge": 800, "longest_edge": 1333})
+    backbone = SwinConfig(embed_dim=96, depths=[2, 2, 6, 2], num_heads=[3, 6, 12, 24], window_size=7, patch_size=4,
+                          mlp_ratio=4.0, out_features=["stage2", "stage3", "stage4"])
+    text = BertConfig(vocab_size=30522, hidden_size=768, num_hidden_layers=12, num_attention_heads=12, intermediate_size=3072,
+                      max_position_embeddings=512, type_vocab_size=2)
+    config = GroundingDinoConfig(backbone_config=backbone, text_config=text, d_model=256, num_queries=900, max_text_len=256,
+                                 encoder_layers=6, decoder_layers=6, encoder_ffn_dim=2048, decoder_ffn_dim=2048,
+                                 encoder_attention_heads=8, decoder_attention_heads=8, encoder_n_points=4, decoder_n_points=4,
+                                 num_feature_levels=4, two_stage=True)
+    image_processor = GroundingDinoImageProcessor(size={"shortest_edge": 800, "longest_edge": 1333})
     with torch.device(device):
         model = GroundingDinoForObjectDetection(config).eval()
     model.save_pretrained(out)
-    GroundingDinoProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(out)
+    GroundingDinoProcessor(image_processor=image_processor, tokenizer=tiny_models.prompt_word_tokenizer()).save_pretrained(out)
 
 
-def _build_owlv2(out: Path, tiny: bool, device: str) -> None:
+def _build_owlv2(out: Path, device: str) -> None:
     """OWLv2-B/16: Owlv2Config defaults (CLIP B/16 towers, projection 512) at 960x960, as
     google/owlv2-base-patch16-ensemble. Character-level CLIP tokenizer (queries are padded to the
     16 positions anyway, so the text tower's cost is that of the real tokenizer)."""
     import torch
-    from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
+    from transformers import Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
 
-    out.mkdir(parents=True, exist_ok=True)
-    vocab = {"!": 0, "<|startoftext|>": 1, "<|endoftext|>": 2}
-    for i, c in enumerate("abcdefghijklmnopqrstuvwxyz"):
-        vocab[c], vocab[c + "</w>"] = 3 + i, 29 + i
-    (out / "vocab.json").write_text(json.dumps(vocab))
-    (out / "merges.txt").write_text("#version: 0.2\n")
-    tokenizer = CLIPTokenizer(vocab_file=str(out / "vocab.json"), merges_file=str(out / "merges.txt"), pad_token="!")
-    ids = dict(bos_token_id=1, eos_token_id=2, pad_token_id=0)
-    if tiny:
-        config = Owlv2Config(
-            text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                             max_position_embeddings=16, **ids),
-            vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=64, patch_size=16),
-            projection_dim=32)
-        side = 64
-    else:
-        config = Owlv2Config(
-            text_config=dict(vocab_size=49408, hidden_size=512, intermediate_size=2048, num_hidden_layers=12, num_attention_heads=8,
-                             max_position_embeddings=16, **ids),
-            vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12, image_size=960,
-                               patch_size=16),
-            projection_dim=512)
-        side = 960
+    tokenizer, _ = tiny_models.char_clip_tokenizer(out)
+    config = Owlv2Config(
+        text_config=dict(vocab_size=49408, hidden_size=512, intermediate_size=2048, num_hidden_layers=12, num_attention_heads=8,
+                         max_position_embeddings=16, bos_token_id=1, eos_token_id=2, pad_token_id=0),
+        vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12, image_size=960,
+                           patch_size=16),
+        projection_dim=512)
     with torch.device(device):
         model = Owlv2ForObjectDetection(config).eval()
     model.save_pretrained(out)
-    Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": side, "width": side}), tokenizer=tokenizer).save_pretrained(out)
+    Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": 960, "width": 960}), tokenizer=tokenizer).save_pretrained(out)
 
 
-def _sam_vision(name: str, tiny: bool) -> dict:
-    if tiny:
-        return dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=256, patch_size=16,
-                    output_channels=32, window_size=4, global_attn_indexes=[1], mlp_dim=64, num_pos_feats=16)
+def _sam_vision(name: str) -> dict:
     if name == "sam-b":  # facebook/sam-vit-base (= SamVisionConfig defaults)
         return dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12, global_attn_indexes=[2, 5, 8, 11], mlp_dim=3072,
                     image_size=1024, patch_size=16, window_size=14, output_channels=256)
@@ -152,49 +116,43 @@ def _sam_vision(name: str, tiny: bool) -> dict:
                 image_size=1024, patch_size=16, window_size=14, output_channels=256)  # facebook/sam-vit-huge
 
 
-def _build_sam(name: str, out: Path, tiny: bool, device: str) -> None:
+def _build_sam(name: str, out: Path, device: str) -> None:
     """SAM ViT-B / ViT-H: SamConfig with the vision config of facebook/sam-vit-base / sam-vit-huge,
-    default prompt encoder and mask decoder, SamProcessor at 1024 px (tiny: 256 px)."""
+    default prompt encoder and mask decoder, SamProcessor at 1024 px."""
     import torch
     from transformers import SamConfig, SamImageProcessor, SamModel, SamProcessor
 
-    if tiny:
-        config = SamConfig(vision_config=_sam_vision(name, tiny),
-                           prompt_encoder_config=dict(hidden_size=32, image_size=256, patch_size=16, mask_input_channels=4),
-                           mask_decoder_config=dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, mlp_dim=64,
-                                                    iou_head_hidden_dim=32))
-        processor = SamImageProcessor(size={"longest_edge": 256}, pad_size={"height": 256, "width": 256})
-    else:
-        config = SamConfig(vision_config=_sam_vision(name, tiny))
-        processor = SamImageProcessor(size={"longest_edge": 1024}, pad_size={"height": 1024, "width": 1024})
     with torch.device(device):
-        model = SamModel(config).eval()
+        model = SamModel(SamConfig(vision_config=_sam_vision(name))).eval()
     model.save_pretrained(out)
-    SamProcessor(image_processor=processor).save_pretrained(out)
+    SamProcessor(image_processor=SamImageProcessor(size={"longest_edge": 1024}, pad_size={"height": 1024, "width": 1024})).save_pretrained(out)
 
 
 def build_weights(name: str, out: Path, *, tiny: bool = False, device: str = "cpu") -> Path:
     """A random-weight model `name` (one of MODELS) saved as a weights directory at `out`.
 
     Args:
-        tiny: tiny configs (tests, smoke runs) instead of the real architectures' sizes.
-        device: where the random weights are initialised (cuda is much faster for ViT-H).
+        tiny: the tests' tiny models (tests/labeling2d/_tiny_models.py; smoke runs) instead of the
+            real architectures' sizes.
+        device: where the random weights are initialised (cuda is much faster for ViT-H; tiny: cpu).
     """
     import torch
 
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; choose from {', '.join(MODELS)}")
+    if tiny:
+        builder = {"gdino": tiny_models.build_grounding_dino, "owlv2": tiny_models.build_owlv2}.get(name, tiny_models.build_sam)
+        return builder(out)
     torch.manual_seed(0)
     if name == "gdino":
-        _build_grounding_dino(out, tiny, device)
+        _build_grounding_dino(out, device)
     elif name == "owlv2":
-        _build_owlv2(out, tiny, device)
-    elif name in SEGMENTERS:
-        _build_sam(name, out, tiny, device)
+        _build_owlv2(out, device)
     else:
-        raise ValueError(f"unknown model {name!r}; choose from {', '.join(MODELS)}")
-    if not tiny:  # free the built model (reference cycles) before it is loaded back
-        gc.collect()
-        if device.startswith("cuda"):
-            torch.cuda.empty_cache()
+        _build_sam(name, out, device)
+    gc.collect()  # free the built model (reference cycles) before it is loaded back
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
     return out
 
 

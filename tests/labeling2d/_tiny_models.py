@@ -11,20 +11,41 @@ from pathlib import Path
 from cm3d_pipeline.labeling.detectors.prompts import load_prompt_table
 
 
-def _words() -> list[str]:
+def prompt_words() -> list[str]:
+    """BERT's special tokens, "." and every word of the prompt table: a word-level vocabulary."""
     words = sorted({w for p in load_prompt_table().phrases for w in p.split()})
     return ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "."] + words
+
+
+def prompt_word_tokenizer():  # -> transformers.BertTokenizerFast
+    """A word-level BERT tokenizer over prompt_words() (one token per word, as bert-base-uncased gives)."""
+    from transformers import BertTokenizerFast
+
+    return BertTokenizerFast(vocab={w: i for i, w in enumerate(prompt_words())})
+
+
+def char_clip_tokenizer(out: Path):  # -> (transformers.CLIPTokenizer, vocabulary size)
+    """A character-level CLIP tokenizer (pad "!" = 0, start-of-text 1, end-of-text 2) with its files in `out`."""
+    from transformers import CLIPTokenizer
+
+    out.mkdir(parents=True, exist_ok=True)
+    vocab = {"!": 0, "<|startoftext|>": 1, "<|endoftext|>": 2}
+    for i, c in enumerate("abcdefghijklmnopqrstuvwxyz"):
+        vocab[c], vocab[c + "</w>"] = 3 + i, 29 + i
+    (out / "vocab.json").write_text(json.dumps(vocab))
+    (out / "merges.txt").write_text("#version: 0.2\n")
+    return CLIPTokenizer(vocab_file=str(out / "vocab.json"), merges_file=str(out / "merges.txt"), pad_token="!"), len(vocab)
 
 
 def build_grounding_dino(out: Path) -> Path:
     """A GroundingDINO with a 1-layer Swin and a 1-layer BERT over the prompt words."""
     import torch
-    from transformers import (BertConfig, BertTokenizerFast, GroundingDinoConfig, GroundingDinoForObjectDetection,
-                              GroundingDinoImageProcessor, GroundingDinoProcessor, SwinConfig)
+    from transformers import (BertConfig, GroundingDinoConfig, GroundingDinoForObjectDetection, GroundingDinoImageProcessor,
+                              GroundingDinoProcessor, SwinConfig)
 
     torch.manual_seed(0)
-    words = _words()
-    tokenizer = BertTokenizerFast(vocab={w: i for i, w in enumerate(words)})
+    words = prompt_words()
+    tokenizer = prompt_word_tokenizer()
     backbone = SwinConfig(embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1], window_size=7,
                           out_features=["stage2", "stage3", "stage4"])
     text = BertConfig(vocab_size=len(words), hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
@@ -41,18 +62,12 @@ def build_grounding_dino(out: Path) -> Path:
 def build_owlv2(out: Path) -> Path:
     """An OWLv2 with 1-layer CLIP towers over a character-level CLIP tokenizer (start-of-text id 1)."""
     import torch
-    from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
+    from transformers import Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
 
     torch.manual_seed(0)
-    out.mkdir(parents=True, exist_ok=True)
-    vocab = {"!": 0, "<|startoftext|>": 1, "<|endoftext|>": 2}
-    for i, c in enumerate("abcdefghijklmnopqrstuvwxyz"):
-        vocab[c], vocab[c + "</w>"] = 3 + i, 29 + i
-    (out / "vocab.json").write_text(json.dumps(vocab))
-    (out / "merges.txt").write_text("#version: 0.2\n")
-    tokenizer = CLIPTokenizer(vocab_file=str(out / "vocab.json"), merges_file=str(out / "merges.txt"), pad_token="!")
+    tokenizer, vocab_size = char_clip_tokenizer(out)
     config = Owlv2Config(
-        text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+        text_config=dict(vocab_size=vocab_size, hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
                          max_position_embeddings=16, bos_token_id=1, eos_token_id=2, pad_token_id=0),
         vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=64, patch_size=16),
         projection_dim=32)

@@ -64,7 +64,7 @@ def test_quick_mode_times_one_image_and_extrapolates(small_views: list, tmp_path
 
 
 def test_real_size_configs_are_the_published_architectures() -> None:
-    b, h = bench._sam_vision("sam-b", tiny=False), bench._sam_vision("sam-h", tiny=False)
+    b, h = bench._sam_vision("sam-b"), bench._sam_vision("sam-h")
     assert (b["hidden_size"], b["num_hidden_layers"], b["num_attention_heads"], b["global_attn_indexes"]) == (768, 12, 12, [2, 5, 8, 11])
     assert (h["hidden_size"], h["num_hidden_layers"], h["num_attention_heads"], h["global_attn_indexes"]) == (1280, 32, 16, [7, 15, 23, 31])
     boxes = bench.sam_boxes(1600, 900, 20)
