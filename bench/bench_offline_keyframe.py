@@ -21,10 +21,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_results  # noqa: E402
-from bench.study_label_quality import score  # noqa: E402
+from bench.study_label_quality import keyframe_masks, score  # noqa: E402
 from cm3d_pipeline.labeling.config import LabelingConfig  # noqa: E402
-from cm3d_pipeline.labeling.detectors import detect_keyframes  # noqa: E402
-from cm3d_pipeline.labeling.segmenters import segment_frame_detections  # noqa: E402
 from cm3d_pipeline.sensors.reader import SceneLog  # noqa: E402
 from resources.models import Detector2D, Segmenter  # noqa: E402
 
@@ -44,12 +42,9 @@ def run_setting(log_path: Path, detector: object, settings: dict, repeats: int) 
     segmenter = Segmenter(**settings).build()
     best_2d = float("inf")
     for _ in range(repeats):
-        masks = {}
         with SceneLog(log_path) as log:
             start = time.perf_counter()
-            dets = detect_keyframes(log, list(range(log.num_keyframes)), detector, batch_size=6)
-            for i, d in dets.items():
-                masks[(log.scene, i)], _ = segment_frame_detections(log, i, d, segmenter)
+            masks = keyframe_masks(log, detector, segmenter)
             best_2d = min(best_2d, (time.perf_counter() - start) / log.num_keyframes)
     return masks, best_2d
 

@@ -49,8 +49,6 @@ HEADING_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "ba
 def cached_masks(logs: list[Path], cache: Path, detector: str, grabcut_crop_px: int, oracle_noise: float,
                  oracle_miss_rate: float, segmenter: str = "grabcut") -> dict[tuple[str, int], pa.Table]:
     """camera_masks of every keyframe, computed once (oracle or coco-ssd + GrabCut) and cached."""
-    from cm3d_pipeline.labeling.detectors import detect_keyframes
-    from cm3d_pipeline.labeling.segmenters import segment_frame_detections
     from resources.models import Detector2D, Segmenter
 
     key = f"{detector}_{segmenter}_{grabcut_crop_px}_{oracle_noise}_{oracle_miss_rate}_" + "_".join(p.stem for p in logs)
@@ -62,12 +60,19 @@ def cached_masks(logs: list[Path], cache: Path, detector: str, grabcut_crop_px: 
     out = {}
     for p in logs:
         with SceneLog(p) as log:
-            dets = detect_keyframes(log, list(range(log.num_keyframes)), det, batch_size=6)
-            for i, d in dets.items():
-                out[(log.scene, i)], _ = segment_frame_detections(log, i, d, seg)
+            out.update(keyframe_masks(log, det, seg))
     cache.mkdir(parents=True, exist_ok=True)
     path.write_bytes(pickle.dumps(out))
     return out
+
+
+def keyframe_masks(log: SceneLog, detector: object, segmenter: object) -> dict[tuple[str, int], pa.Table]:
+    """camera_masks of every keyframe of one log: the 2D stage's library calls (detector and segmenter backends)."""
+    from cm3d_pipeline.labeling.detectors import detect_keyframes
+    from cm3d_pipeline.labeling.segmenters import segment_frame_detections
+
+    dets = detect_keyframes(log, list(range(log.num_keyframes)), detector, batch_size=6)
+    return {(log.scene, i): segment_frame_detections(log, i, d, segmenter)[0] for i, d in dets.items()}
 
 
 def label_scene(log: SceneLog, masks: dict[tuple[str, int], pa.Table], config: LabelingConfig) -> list[pa.Table]:
