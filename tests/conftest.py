@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,22 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("CM3D_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
 NUSC_SAMPLE = SHARED_DATA / "nuscenes-scene0061-kf0"
 AV2_LOG = SHARED_DATA / "av2-7fab2350"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under xdist, each worker (and the processes it starts) computes on one thread.
+
+    Two workers with torch's and OpenCV's default pools (one thread per core each) oversubscribe
+    the cores: the training fixtures ran 3x slower beside another worker than alone.
+    """
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
+        os.environ.setdefault(name, "1")
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    if "cv2" in sys.modules:
+        sys.modules["cv2"].setNumThreads(1)
 
 
 def _require(path: Path) -> Path:
