@@ -65,7 +65,7 @@ def camera_detections(
             for key, index in frames:
                 out[key] = tables[index]
                 cam = overlay_camera(out[key])
-                image = camera_views(log, index, [cam])[0].image if cam else None
+                image = camera_views(log, index, [cam], instances=False)[0].image if cam else None
                 meta = _frame_metadata(out[key], model.name, model.blind_classes, model.is_oracle)
                 meta.update(_overlay_metadata(label_store, "camera_detections", scene, index, image, out[key], cam,
                                               with_masks=False, title=f"{model.name} boxes"))
@@ -94,7 +94,10 @@ def camera_masks(
                 meta = _frame_metadata(table, model.name, (), "oracle" in sources)
                 meta.update({"detector": ", ".join(sources), "mask_pixels": int(sum(table.column("mask_area").to_pylist()))})
                 del meta["classes_not_detectable"]
-                meta.update(_overlay_metadata(label_store, "camera_masks", scene, index, images[cam][0] if cam else None,
+                image = images[cam][0] if cam else None
+                if cam and image is None:  # a segmenter that needs no pixels: decode the one image drawn
+                    image = camera_views(log, index, [cam], instances=False)[0].image
+                meta.update(_overlay_metadata(label_store, "camera_masks", scene, index, image,
                                               table, cam, with_masks=True, title=f"{model.name} masks"))
                 context.add_asset_metadata(meta, partition_key=key)
     return versioned_output(context, out, stage_settings("camera_masks", {"segmenter": segmenter}))

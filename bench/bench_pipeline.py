@@ -9,14 +9,15 @@ wall per frame, step time per stage per frame (from the runs' STEP_START / STEP_
 the orchestration share (wall minus step time), and the growth from the smallest to the largest
 size (linear means the per-frame figures stay flat). Scene generation is not timed.
 
-    python bench/bench_pipeline.py [--frames 100,1000] [--keyframes 10] [--width 1600 --height 900]
+    python bench/bench_pipeline.py [--frames 100,1000] [--keyframes 10] [--width 1600 --height 900] [--distinct 10]
 
-Writes bench/results/pipeline.json.
+Writes bench/results/pipeline.json (pipeline_<W>x<H>.json at another image size).
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -44,8 +45,14 @@ def step_seconds(instance, run_ids) -> dict[str, float]:
     return dict(out)
 
 
-def measure(num_frames: int, keyframes: int, width: int, height: int, seed: int) -> dict:
-    """Generate the scenes, label them through Dagster, and return the figures of that size."""
+def measure(num_frames: int, keyframes: int, width: int, height: int, seed: int, distinct: int | None = None) -> dict:
+    """Generate the scenes, label them through Dagster, and return the figures of that size.
+
+    Args:
+        distinct: scenes generated; the others are byte copies of them under their own names
+            (every copy is a scene of its own to the pipeline: scenes are named by file), which
+            keeps a 1,000-frame run's generation time to that of 100 frames.
+    """
     import dagster as dg
 
     from cm3d_pipeline.local_runs import run_scenes
@@ -58,7 +65,11 @@ def measure(num_frames: int, keyframes: int, width: int, height: int, seed: int)
         config = SynthConfig().with_overrides(num_keyframes=keyframes, image_width=width, image_height=height)
         start = time.perf_counter()
         for i in range(num_scenes):
-            generate_scene(root / "logs" / f"bench-{i:04d}.mcap", config, seed=seed + i, name=f"bench-{i:04d}")
+            path = root / "logs" / f"bench-{i:04d}.mcap"
+            if distinct is not None and i >= distinct:
+                shutil.copyfile(root / "logs" / f"bench-{i % distinct:04d}.mcap", path)
+            else:
+                generate_scene(path, config, seed=seed + i, name=f"bench-{i:04d}")
         generate_s = time.perf_counter() - start
         models = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backend="box")}
         with dg.instance_for_test() as instance:
@@ -83,18 +94,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=1600)
     parser.add_argument("--height", type=int, default=900)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--distinct", type=int, default=None,
+                        help="scenes generated per size; the rest are copies (default: all generated)")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.frames.split(",") if s.strip()]
     runs = []
     for size in sizes:
-        figures = measure(size, args.keyframes, args.width, args.height, args.seed)
+        figures = measure(size, args.keyframes, args.width, args.height, args.seed, args.distinct)
         runs.append(figures)
         top = ", ".join(f"{k} {v}" for k, v in list(figures["per_stage_ms_per_frame"].items())[:6])
         print(f"{figures['frames']} frames: {figures['ms_per_frame']} ms/frame wall, {figures['step_ms_per_frame']} ms in steps, "
               f"orchestration {figures['orchestration_share']:.0%} ({top})", flush=True)
     growth = round(runs[-1]["ms_per_frame"] / runs[0]["ms_per_frame"], 2) if len(runs) > 1 else None
-    path = write_results("pipeline", {
+    name = "pipeline" if (args.width, args.height) == (1600, 900) else f"pipeline_{args.width}x{args.height}"
+    path = write_results(name, {
         "setup": {"keyframes_per_scene": args.keyframes, "image": [args.width, args.height], "cameras": 6,
+                  "distinct_scenes": args.distinct,
                   "detector": "oracle", "segmenter": "box", "runs": "local_runs.run_scenes (ingest, frames, rollup per scene)"},
         "sizes": runs, "ms_per_frame_growth_largest_vs_smallest": growth,
     })

@@ -23,6 +23,7 @@ from cm3d_pipeline.boxes import boxes_table
 from cm3d_pipeline.errors import IncompleteLogError, SensorLogError
 from cm3d_pipeline.geometry import make_transform, quat_to_yaw
 from cm3d_pipeline.sensors import topics
+from cm3d_pipeline.sensors.image_header import image_size as compressed_image_size
 from cm3d_pipeline.storage import as_path, open_for_reading
 from cm3d_pipeline.sensors.records import (
     CameraImage,
@@ -344,6 +345,23 @@ class SceneLog:
             raise SensorLogError(self.path, f"image is {decoded.shape[1]}x{decoded.shape[0]} but the calibration says {cam.width}x{cam.height}",
                                  topic=topic, timestamp_ns=image.timestamp_ns)
         return decoded
+
+    def image_size(self, image: CameraImage) -> tuple[int, int]:
+        """(width, height) of a compressed image from its header (no decode), checked against the calibration.
+
+        Raises:
+            SensorLogError: the header cannot be read, or its size differs from the calibration's.
+        """
+        topic = topics.image_topic(image.camera)
+        size = compressed_image_size(image.data)
+        if size is None:
+            raise SensorLogError(self.path, f"image ({image.format}, {len(image.data)} bytes) has no readable JPEG/PNG header",
+                                 topic=topic, timestamp_ns=image.timestamp_ns)
+        cam = self.cameras[image.camera]
+        if size != (cam.width, cam.height):
+            raise SensorLogError(self.path, f"image is {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height}",
+                                 topic=topic, timestamp_ns=image.timestamp_ns)
+        return size
 
     def decode_instances(self, frame: Keyframe, camera: str) -> NDArray:
         """Per-pixel instance ids (H, W) uint16 of a synthetic keyframe's camera (0 = background)."""

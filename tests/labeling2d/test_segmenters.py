@@ -14,12 +14,34 @@ from tests.labeling2d._real import object_pixels, visible_gt
 from tests.tiny_logs import tiny_camera
 
 
+def _reference_rle(mask: np.ndarray) -> list[int]:
+    """COCO's uncompressed RLE by its definition: column-major runs, the first one background."""
+    runs, value, count = [], False, 0
+    for pixel in mask.reshape(-1, order="F"):
+        if bool(pixel) != value:
+            runs.append(count)
+            value, count = bool(pixel), 0
+        count += 1
+    return runs + [count]
+
+
 def test_rle_round_trip() -> None:
     rng = np.random.default_rng(0)
     for mask in (rng.random((7, 5)) > 0.5, np.ones((3, 4), bool), np.zeros((2, 2), bool)):
         runs = encode_rle(mask)
         assert runs.sum() == mask.size
         np.testing.assert_array_equal(decode_rle(runs, *mask.shape), mask)
+
+
+def test_rle_matches_the_definition_with_empty_columns_on_either_side() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        h, w = rng.integers(1, 12, 2)
+        mask = rng.random((h, w)) < rng.random()
+        mask[:, : rng.integers(0, w + 1)] = False  # background columns before the object
+        mask[:, w - rng.integers(0, w + 1):] &= rng.random() < 0.5  # and, half the time, after it
+        runs = encode_rle(mask)
+        assert runs.dtype == np.int32 and runs.tolist() == _reference_rle(mask), mask
 
 
 def test_erosion_3x3_one_iteration() -> None:

@@ -26,7 +26,8 @@ class CameraView:
 
     Attributes:
         scene, frame, camera: where the image comes from (frame = keyframe index).
-        image: (H, W, 3) uint8 BGR, the stored image size.
+        image: (H, W, 3) uint8 BGR, the stored image size; None for backends that need no pixels
+            (`needs_pixels` False), which read `size` only.
         info: the camera's calibration for that size.
         T_global_from_ego: (4, 4) float64 ego pose at the image timestamp.
         annotations: ground-truth boxes (BOX_SCHEMA, global frame), or None when the log has none.
@@ -36,7 +37,7 @@ class CameraView:
     scene: str
     frame: int
     camera: str
-    image: NDArray
+    image: NDArray | None
     info: CameraInfo
     T_global_from_ego: NDArray
     annotations: pa.Table | None = None
@@ -44,8 +45,10 @@ class CameraView:
 
     @property
     def size(self) -> tuple[int, int]:
-        """(width, height) of the stored image in pixels."""
-        return int(self.image.shape[1]), int(self.image.shape[0])
+        """(width, height) of the stored image in pixels (the calibration's, which the log reader checked)."""
+        if self.image is not None:
+            return int(self.image.shape[1]), int(self.image.shape[0])
+        return int(self.info.width), int(self.info.height)
 
 
 @dataclass(frozen=True)
@@ -91,11 +94,14 @@ class DetectorBackend(ABC):
         name: backend name written in the `source` column ("coco-ssd", "oracle", ...).
         blind_classes: classes this backend can never output (e.g. COCO has no traffic cones).
         is_oracle: True for backends that read ground truth; never report them as a detector.
+        needs_pixels: False for backends that never read `CameraView.image` (the oracle): their
+            views are built without decoding the images.
     """
 
     name: str = ""
     blind_classes: tuple[str, ...] = ()
     is_oracle: bool = False
+    needs_pixels: bool = True
 
     @abstractmethod
     def detect(self, views: Sequence[CameraView]) -> list[Detections]:

@@ -15,21 +15,27 @@ from cm3d_pipeline.sensors.records import Keyframe
 logger = logging.getLogger(__name__)
 
 
-def camera_views(log: SceneLog, index: int, cameras: Sequence[str] | None = None) -> list[CameraView]:
-    """Decoded camera views of keyframe `index` (cameras with an image, in log order).
+def camera_views(log: SceneLog, index: int, cameras: Sequence[str] | None = None, *, decode: bool = True,
+                 instances: bool = True) -> list[CameraView]:
+    """Camera views of keyframe `index` (cameras with an image, in log order).
 
     Args:
         cameras: restrict to these cameras; None = all cameras with an image at the keyframe.
+        decode: decode the images; False leaves `CameraView.image` None and checks only the
+            size in each image's header (for backends whose `needs_pixels` is False).
+        instances: decode the synthetic logs' instance images (`CameraView.instance_ids`), which
+            only the oracle reads.
 
     Raises:
         CameraCalibrationError: a camera has an image but no calibration.
         SensorLogError: an image cannot be decoded or does not match its calibration.
     """
-    return keyframe_views(log, log.keyframe(index), cameras)
+    return keyframe_views(log, log.keyframe(index), cameras, decode=decode, instances=instances)
 
 
-def keyframe_views(log: SceneLog, frame: Keyframe, cameras: Sequence[str] | None = None) -> list[CameraView]:
-    """Decoded camera views of a keyframe read from `log` (see camera_views)."""
+def keyframe_views(log: SceneLog, frame: Keyframe, cameras: Sequence[str] | None = None, *,
+                   decode: bool = True, instances: bool = True) -> list[CameraView]:
+    """Camera views of a keyframe read from `log` (see camera_views)."""
     index = frame.index
     views = []
     for cam, image in frame.images.items():
@@ -38,18 +44,22 @@ def keyframe_views(log: SceneLog, frame: Keyframe, cameras: Sequence[str] | None
         info = frame.cameras.get(cam)
         if info is None:
             raise CameraCalibrationError(frame.scene, index, cam, sorted(frame.cameras))
-        ids = log.decode_instances(frame, cam) if cam in frame.instances else None
-        views.append(CameraView(scene=frame.scene, frame=index, camera=cam, image=log.decode_image(image), info=info,
+        ids = log.decode_instances(frame, cam) if instances and cam in frame.instances else None
+        pixels = log.decode_image(image) if decode else None
+        if not decode:
+            log.image_size(image)
+        views.append(CameraView(scene=frame.scene, frame=index, camera=cam, image=pixels, info=info,
                                 T_global_from_ego=frame.T_global_from_ego_at_camera[cam],
                                 annotations=frame.annotations, instance_ids=ids))
     return views
 
 
-def iter_view_batches(log: SceneLog, indices: Sequence[int], batch_size: int) -> Iterator[list[CameraView]]:
+def iter_view_batches(log: SceneLog, indices: Sequence[int], batch_size: int, *, decode: bool = True,
+                      instances: bool = True) -> Iterator[list[CameraView]]:
     """Views of the given keyframes, all cameras, in batches of at most `batch_size` images."""
     batch: list[CameraView] = []
     for index in indices:
-        for view in camera_views(log, index):
+        for view in camera_views(log, index, decode=decode, instances=instances):
             batch.append(view)
             if len(batch) >= batch_size:
                 yield batch
@@ -64,7 +74,7 @@ def detect_keyframes(log: SceneLog, indices: Sequence[int], detector: DetectorBa
     Frames whose cameras find nothing get an empty table.
     """
     tables: dict[int, list[pa.Table]] = {i: [] for i in indices}
-    for batch in iter_view_batches(log, indices, batch_size):
+    for batch in iter_view_batches(log, indices, batch_size, decode=detector.needs_pixels, instances=detector.is_oracle):
         found = detector.detect(batch)
         for view, dets in zip(batch, found):
             tables[view.frame].append(detections_table([view], [dets], detector.name))

@@ -80,10 +80,11 @@ def _box_from_corners(view: CameraView, box7: list[float]) -> NDArray | None:
 def instance_boxes(instance_ids: NDArray) -> dict[int, tuple[NDArray, int]]:
     """Every instance of an instance image (value > 0): its pixel box [x1, y1, x2 + 1, y2 + 1] and
     its pixel count, in one pass over the image (not one pass per instance)."""
-    ys, xs = np.nonzero(instance_ids)
-    if not len(xs):
+    flat = np.flatnonzero(instance_ids)  # one index array: half the cost of 2D nonzero
+    if not len(flat):
         return {}
-    values = instance_ids[ys, xs]
+    values = instance_ids.reshape(-1)[flat]
+    ys, xs = np.divmod(flat, instance_ids.shape[1])
     order = np.argsort(values, kind="stable")
     values, xs, ys = values[order], xs[order], ys[order]
     starts = np.flatnonzero(np.r_[True, values[1:] != values[:-1]])
@@ -114,6 +115,7 @@ class OracleDetector(DetectorBackend):
 
     name = "oracle"
     is_oracle = True
+    needs_pixels = False  # boxes come from the annotations and instance images
 
     def __init__(self, *, noise: float = 0.0, miss_rate: float = 0.0, false_positives_per_image: float = 0.0,
                  seed: int = 0, min_side_px: float = 4.0, min_pixels: int = 20, min_lidar_points: int = 1) -> None:

@@ -17,9 +17,12 @@ class SegmenterBackend(ABC):
 
     Attributes:
         name: backend name written in the `segmenter` column.
+        needs_pixels: False for backends that read only the image's shape (box masks): they are
+            given a zero-copy stand-in of the image's shape instead of the decoded image.
     """
 
     name: str = ""
+    needs_pixels: bool = True
 
     @abstractmethod
     def segment(self, image: NDArray, boxes: NDArray) -> NDArray:
@@ -32,6 +35,12 @@ class SegmenterBackend(ABC):
         Returns:
             (N, H, W) bool, one mask per box (single-mask output).
         """
+
+
+def blank_image(width: int, height: int) -> NDArray:
+    """A read-only (height, width, 3) uint8 image of zeros that takes no memory (a broadcast view),
+    the image `needs_pixels = False` segmenters are given."""
+    return np.broadcast_to(np.zeros((1, 1, 3), dtype=np.uint8), (height, width, 3))
 
 
 def box_masks(boxes: NDArray, height: int, width: int) -> NDArray:

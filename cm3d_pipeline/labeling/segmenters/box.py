@@ -11,6 +11,7 @@ class BoxSegmenter(SegmenterBackend):
     """Masks that fill their boxes."""
 
     name = "box"
+    needs_pixels = False  # a box mask depends on the image size only
 
     def segment(self, image: NDArray, boxes: NDArray) -> NDArray:
         return box_masks(boxes, image.shape[0], image.shape[1])

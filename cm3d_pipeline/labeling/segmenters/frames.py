@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.labeling.detectors.frames import camera_views
-from cm3d_pipeline.labeling.segmenters.base import SegmenterBackend, erode_masks, masks_table
+from cm3d_pipeline.labeling.segmenters.base import SegmenterBackend, blank_image, erode_masks, masks_table
 from cm3d_pipeline.sensors.reader import SceneLog
 
 
@@ -31,14 +31,15 @@ def segment_frame_detections(log: SceneLog, index: int, detections: pa.Table, se
 
     Returns:
         the MASK_SCHEMA table and, per camera with detections, (image BGR, (N, H, W)
-        masks) for overlays.
+        masks) for overlays; the image is None when the segmenter needs no pixels (its images
+        are not decoded).
 
     Raises:
         Cm3dError: a detection names a camera the keyframe has no image for, or its stored image
             size differs from the image's.
     """
     cams = list(dict.fromkeys(detections.column("camera").to_pylist()))
-    views = {v.camera: v for v in camera_views(log, index, cams)} if cams else {}
+    views = {v.camera: v for v in camera_views(log, index, cams, decode=segmenter.needs_pixels, instances=False)} if cams else {}
     masks: list[NDArray | None] = [None] * detections.num_rows
     per_camera: dict[str, tuple[NDArray, NDArray]] = {}
     for cam in cams:
@@ -50,7 +51,10 @@ def segment_frame_detections(log: SceneLog, index: int, detections: pa.Table, se
         if (int(sub.column("image_width")[0].as_py()), int(sub.column("image_height")[0].as_py())) != view.size:
             raise Cm3dError(f"scene {log.name}, keyframe {index}, camera {cam}: detections are for a "
                             f"{sub.column('image_width')[0]}x{sub.column('image_height')[0]} image, the log's is {view.size}")
-        cam_masks = erode_masks(segmenter.segment(view.image, detection_boxes(sub)), erosion_iterations, erosion_kernel_px)
+        image = view.image if view.image is not None else blank_image(*view.size)
+        cam_masks = segmenter.segment(image, detection_boxes(sub))
+        if erosion_iterations > 0:
+            cam_masks = erode_masks(cam_masks, erosion_iterations, erosion_kernel_px)
         per_camera[cam] = (view.image, cam_masks)
         for r, m in zip(rows, cam_masks):
             masks[r] = m
