@@ -7,12 +7,15 @@ NMS output a subset of its input). Box assets have two checks: `<asset>_valid` (
 non-finite values, non-positive sizes, unknown classes; blocking on the labels that feed
 training, ground truth and fused_pseudo_labels, so a failure stops what depends on them) and
 `<asset>_plausible` (range, ground, size priors; a warning: one odd pseudo-label should not stop
-a scene). A failing check's description names the frame and the box.
+a scene). A failing check's description names the frame and the box. An asset's checks run as
+one step (a multi-asset check, `<asset>_checks`) that reads each partition once: each check
+still has its own name, severity and blocking, and can be selected alone.
 """
 
 
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import dagster as dg
@@ -48,29 +51,56 @@ def _ego_xyz(store: LabelStore, sensor_logs: SensorLogStore, scene: str, index: 
     return np.asarray(xyz, dtype=np.float64)
 
 
-def _frame_check(asset: str, rule: FrameCheck, *, blocking: bool, needs_ego: bool, description: str, name: str = "valid",
-                 severity: dg.AssetCheckSeverity = dg.AssetCheckSeverity.ERROR) -> dg.AssetChecksDefinition:
-    @dg.asset_check(asset=asset, name=f"{asset}_{name}", partitions_def=FRAMES, blocking=blocking, description=description)
-    def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot) -> dg.AssetCheckResult:
+@dataclass(frozen=True)
+class FrameRule:
+    """One check of a per-frame asset: its name suffix, its rule and how a failure counts."""
+
+    name: str
+    rule: FrameCheck
+    description: str
+    blocking: bool = False
+    needs_ego: bool = False
+    severity: dg.AssetCheckSeverity = dg.AssetCheckSeverity.ERROR
+
+
+def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinition:
+    """The checks of one per-frame asset as one step: each partition is read once for all its rules.
+
+    Each rule is a check of its own in the UI (`<asset>_<name>`, its own severity and blocking);
+    a selection of some of them runs only those.
+    """
+    specs = {f"{asset}_{r.name}": r for r in rules}
+
+    @dg.multi_asset_check(
+        name=f"{asset}_checks", can_subset=True,
+        specs=[dg.AssetCheckSpec(name, asset=asset, partitions_def=FRAMES, blocking=r.blocking, description=r.description)
+               for name, r in specs.items()])
+    def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot):
         store: LabelStore = label_store.store
+        chosen = {k.name: specs[k.name] for k in context.selected_asset_check_keys}
         cache: dict = {}
-        failed, checked = [], 0
+        failed: dict[str, list[str]] = {name: [] for name in chosen}
+        checked = 0
         for key in context.partition_keys:
             scene, frame = split_partition_key(key)
             if store.find(asset, scene, frame) is None:
                 continue  # a frame the scene does not have (ranges skip those)
             extra: dict[str, Any] = {"store": store, "scene": scene, "frame": frame}
-            if needs_ego:
+            if any(r.needs_ego for r in chosen.values()):
                 extra["ego"] = _ego_xyz(store, sensor_logs, scene, frame_index(frame or ""), cache)
-            problems = rule(store.read(asset, scene, frame), extra)
+            value = store.read(asset, scene, frame)
             checked += 1
-            if problems:
-                failed.append(checks.describe(problems, asset=asset, scene=scene, frame=frame_index(frame or "")))
-        return dg.AssetCheckResult(
-            passed=not failed, severity=severity,
-            description="; ".join(failed[:3]) + (f"; and {len(failed) - 3} more frames" if len(failed) > 3 else "")
-            if failed else f"{checked} frames valid",
-            metadata={"frames_checked": checked, "frames_failed": len(failed)})
+            for name, r in chosen.items():
+                problems = r.rule(value, extra)
+                if problems:
+                    failed[name].append(checks.describe(problems, asset=asset, scene=scene, frame=frame_index(frame or "")))
+        for name, r in chosen.items():
+            bad = failed[name]
+            yield dg.AssetCheckResult(
+                check_name=name, asset_key=asset, passed=not bad, severity=r.severity,
+                description="; ".join(bad[:3]) + (f"; and {len(bad) - 3} more frames" if len(bad) > 3 else "")
+                if bad else f"{checked} frames valid",
+                metadata={"frames_checked": checked, "frames_failed": len(bad)})
 
     return check
 
@@ -99,35 +129,36 @@ def _implausible_boxes(*, priors: bool, classes: tuple[str, ...] = CLASSES) -> F
     return rule
 
 
-def _box_checks(asset: str, *, blocking: bool, priors: bool, classes: tuple[str, ...] = CLASSES, what: str) -> list:
-    return [
-        _frame_check(asset, _corrupt_boxes(classes), blocking=blocking, needs_ego=False,
-                     description=f"{what}: finite, positive sizes, valid classes" + (" (blocking: training reads it)" if blocking else "")),
-        _frame_check(asset, _implausible_boxes(priors=priors, classes=classes), blocking=False, needs_ego=True, name="plausible",
-                     severity=dg.AssetCheckSeverity.WARN,
-                     description=f"{what}: within {MAX_RANGE_M:g} m, near the ground" + (", sizes within 3x of the class priors" if priors else "")),
-    ]
+def _box_checks(asset: str, *, blocking: bool, priors: bool, classes: tuple[str, ...] = CLASSES, what: str) -> dg.AssetChecksDefinition:
+    return _frame_checks(asset, [
+        FrameRule("valid", _corrupt_boxes(classes), blocking=blocking,
+                  description=f"{what}: finite, positive sizes, valid classes" + (" (blocking: training reads it)" if blocking else "")),
+        FrameRule("plausible", _implausible_boxes(priors=priors, classes=classes), needs_ego=True, severity=dg.AssetCheckSeverity.WARN,
+                  description=f"{what}: within {MAX_RANGE_M:g} m, near the ground" + (", sizes within 3x of the class priors" if priors else "")),
+    ])
 
 
 def _nms_subset(value: Any, extra: dict[str, Any]) -> list[checks.Problem]:
     return checks.check_subset(value, extra["store"].read("frame_cuboids", extra["scene"], extra["frame"]))
 
 
+def _one_check(asset: str, rule: FrameCheck, description: str) -> dg.AssetChecksDefinition:
+    return _frame_checks(asset, [FrameRule("valid", rule, description=description)])
+
+
 FRAME_CHECKS = [
-    *_box_checks("ground_truth_boxes", blocking=True, priors=False, what="ground-truth boxes"),
-    _frame_check("camera_detections", lambda v, e: checks.check_detections(v), blocking=False, needs_ego=False,
-                 description="finite 2D boxes inside their image, scores in [0, 1], valid classes"),
-    _frame_check("camera_masks", lambda v, e: checks.check_masks(v), blocking=False, needs_ego=False,
-                 description="masks at their image's size (run lengths, areas), boxes inside the image, valid classes"),
-    _frame_check("lidar_sweeps", lambda v, e: checks.check_points(v), blocking=False, needs_ego=False,
-                 description="(N, 5) finite points"),
-    *_box_checks("frame_cuboids", blocking=False, priors=True, what="lifted cuboids"),
-    _frame_check("nms_cuboids", _nms_subset, blocking=False, needs_ego=False,
-                 description="every NMS output box is one of its frame_cuboids"),
-    *_box_checks("bev_boxes", blocking=False, priors=False, classes=(*CLASSES, AGNOSTIC_CLASS), what="LiDAR-only boxes"),
+    _box_checks("ground_truth_boxes", blocking=True, priors=False, what="ground-truth boxes"),
+    _one_check("camera_detections", lambda v, e: checks.check_detections(v),
+               "finite 2D boxes inside their image, scores in [0, 1], valid classes"),
+    _one_check("camera_masks", lambda v, e: checks.check_masks(v),
+               "masks at their image's size (run lengths, areas), boxes inside the image, valid classes"),
+    _one_check("lidar_sweeps", lambda v, e: checks.check_points(v), "(N, 5) finite points"),
+    _box_checks("frame_cuboids", blocking=False, priors=True, what="lifted cuboids"),
+    _one_check("nms_cuboids", _nms_subset, "every NMS output box is one of its frame_cuboids"),
+    _box_checks("bev_boxes", blocking=False, priors=False, classes=(*CLASSES, AGNOSTIC_CLASS), what="LiDAR-only boxes"),
     # "object": the class-agnostic labels of keyframes without camera images
-    *_box_checks("fused_pseudo_labels", blocking=True, priors=True, classes=(*CLASSES, AGNOSTIC_CLASS),
-                 what="the pseudo-labels pre-training reads"),
+    _box_checks("fused_pseudo_labels", blocking=True, priors=True, classes=(*CLASSES, AGNOSTIC_CLASS),
+                what="the pseudo-labels pre-training reads"),
 ]
 
 

@@ -47,7 +47,7 @@ def test_checks_pass_on_fresh_labels_and_fail_on_corrupted_ones(tmp_path: Path) 
             return _results(result)
 
         fresh = run_checks()
-        assert len(fresh) == len(FRAME_CHECKS) and all(e.passed for e in fresh.values()), \
+        assert len(fresh) == sum(len(list(c.check_keys)) for c in FRAME_CHECKS) == 12 and all(e.passed for e in fresh.values()), \
             {k: e.description for k, e in fresh.items() if not e.passed}
         # corrupt one frame: a NaN centre, a 30 m car, a box 300 m away; an NMS box that is not an input
         store = LabelStore(labels)
