@@ -355,7 +355,7 @@ class SceneLog:
         topic = topics.image_topic(image.camera)
         size = compressed_image_size(image.data)
         if size is None:
-            raise SensorLogError(self.path, f"image ({image.format}, {len(image.data)} bytes) has no readable JPEG/PNG header",
+            raise SensorLogError(self.path, f"image ({image.format}, {len(image.data)} bytes) cannot be decoded: no readable JPEG/PNG header",
                                  topic=topic, timestamp_ns=image.timestamp_ns)
         cam = self.cameras[image.camera]
         if size != (cam.width, cam.height):

@@ -39,7 +39,7 @@ def test_a_header_that_disagrees_with_the_calibration_is_refused_without_decodin
     with SceneLog(path) as log, pytest.raises(SensorLogError, match=r"wrong.mcap, topic /CAM_FRONT/image, .*image is 200x100 but the calibration says 160x90"):
         camera_views(log, 0, decode=False)
     broken = write_tiny_log(tmp_path / "broken.mcap", image_bytes=b"\xff\xd8 not a jpeg")
-    with SceneLog(broken) as log, pytest.raises(SensorLogError, match="no readable JPEG/PNG header"):
+    with SceneLog(broken) as log, pytest.raises(SensorLogError, match=r"image \(jpeg, \d+ bytes\) cannot be decoded: no readable JPEG/PNG header"):
         camera_views(log, 0, decode=False)
 
 
