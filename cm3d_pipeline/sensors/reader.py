@@ -335,15 +335,12 @@ class SceneLog:
 
     def decode_image(self, image: CameraImage) -> NDArray:
         """Decode a compressed image to (H, W, 3) uint8 BGR, checking it against the calibration."""
-        topic = topics.image_topic(image.camera)
         buf = np.frombuffer(image.data, dtype=np.uint8)
         decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
         if decoded is None:
-            raise SensorLogError(self.path, f"image ({image.format}, {buf.size} bytes) cannot be decoded", topic=topic, timestamp_ns=image.timestamp_ns)
-        cam = self.cameras[image.camera]
-        if decoded.shape[:2] != (cam.height, cam.width):
-            raise SensorLogError(self.path, f"image is {decoded.shape[1]}x{decoded.shape[0]} but the calibration says {cam.width}x{cam.height}",
-                                 topic=topic, timestamp_ns=image.timestamp_ns)
+            raise SensorLogError(self.path, f"image ({image.format}, {buf.size} bytes) cannot be decoded",
+                                 topic=topics.image_topic(image.camera), timestamp_ns=image.timestamp_ns)
+        self._check_image_size(image, (decoded.shape[1], decoded.shape[0]))
         return decoded
 
     def image_size(self, image: CameraImage) -> tuple[int, int]:
@@ -352,16 +349,19 @@ class SceneLog:
         Raises:
             SensorLogError: the header cannot be read, or its size differs from the calibration's.
         """
-        topic = topics.image_topic(image.camera)
         size = compressed_image_size(image.data)
         if size is None:
             raise SensorLogError(self.path, f"image ({image.format}, {len(image.data)} bytes) cannot be decoded: no readable JPEG/PNG header",
-                                 topic=topic, timestamp_ns=image.timestamp_ns)
+                                 topic=topics.image_topic(image.camera), timestamp_ns=image.timestamp_ns)
+        self._check_image_size(image, size)
+        return size
+
+    def _check_image_size(self, image: CameraImage, size: tuple[int, int]) -> None:
+        """Raise when an image's (width, height) differs from its camera's calibration."""
         cam = self.cameras[image.camera]
         if size != (cam.width, cam.height):
             raise SensorLogError(self.path, f"image is {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height}",
-                                 topic=topic, timestamp_ns=image.timestamp_ns)
-        return size
+                                 topic=topics.image_topic(image.camera), timestamp_ns=image.timestamp_ns)
 
     def decode_instances(self, frame: Keyframe, camera: str) -> NDArray:
         """Per-pixel instance ids (H, W) uint16 of a synthetic keyframe's camera (0 = background)."""

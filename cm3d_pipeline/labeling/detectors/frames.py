@@ -45,9 +45,11 @@ def keyframe_views(log: SceneLog, frame: Keyframe, cameras: Sequence[str] | None
         if info is None:
             raise CameraCalibrationError(frame.scene, index, cam, sorted(frame.cameras))
         ids = log.decode_instances(frame, cam) if instances and cam in frame.instances else None
-        pixels = log.decode_image(image) if decode else None
-        if not decode:
-            log.image_size(image)
+        if decode:
+            pixels = log.decode_image(image)
+        else:
+            log.image_size(image)  # the header's size, checked against the calibration
+            pixels = None
         views.append(CameraView(scene=frame.scene, frame=index, camera=cam, image=pixels, info=info,
                                 T_global_from_ego=frame.T_global_from_ego_at_camera[cam],
                                 annotations=frame.annotations, instance_ids=ids))
