@@ -21,7 +21,7 @@ def detection_boxes(table: pa.Table) -> NDArray:
 
 
 def segment_frame_detections(log: SceneLog, index: int, detections: pa.Table, segmenter: SegmenterBackend, *,
-                             erosion_iterations: int = 0, erosion_kernel_px: int = 3) -> tuple[pa.Table, dict[str, tuple[NDArray, NDArray]]]:
+                             erosion_iterations: int = 0, erosion_kernel_px: int = 3) -> tuple[pa.Table, dict[str, tuple[NDArray | None, NDArray]]]:
     """Masks of one keyframe's detections, in the detections' row order.
 
     Args:
@@ -41,7 +41,7 @@ def segment_frame_detections(log: SceneLog, index: int, detections: pa.Table, se
     cams = list(dict.fromkeys(detections.column("camera").to_pylist()))
     views = {v.camera: v for v in camera_views(log, index, cams, decode=segmenter.needs_pixels, instances=False)} if cams else {}
     masks: list[NDArray | None] = [None] * detections.num_rows
-    per_camera: dict[str, tuple[NDArray, NDArray]] = {}
+    per_camera: dict[str, tuple[NDArray | None, NDArray]] = {}
     for cam in cams:
         if cam not in views:
             raise Cm3dError(f"scene {log.name}, keyframe {index}: detections for camera {cam}, which has no image there")
