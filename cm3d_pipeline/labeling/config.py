@@ -126,6 +126,10 @@ class MotionConfig:
         min_gain: the best match must score this much above the zero-motion match (ratio)
             for the object to count as moving.
         min_points: objects with fewer keyframe points are left static.
+        along_heading_classes: classes that move along their long side (vehicles, cycles): a
+            match more than `max_sideways_deg` off the long side their keyframe points show is
+            a match with a neighbour, and the object is left static.
+        max_sideways_deg: that limit, degrees.
     """
 
     enabled: bool = True
@@ -134,6 +138,9 @@ class MotionConfig:
     min_speed_mps: float = 0.5
     min_gain: float = 1.1
     min_points: int = 10
+    along_heading_classes: tuple[str, ...] = ("car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle",
+                                              "bicycle")
+    max_sideways_deg: float = 30.0
 
     def __post_init__(self) -> None:
         bad = {k: v for k, v in self.max_speed_mps.items() if not v > 0}
@@ -142,6 +149,7 @@ class MotionConfig:
         _require(self.min_speed_mps >= 0, "motion.min_speed_mps", self.min_speed_mps, "must be >= 0")
         _require(self.min_gain >= 1, "motion.min_gain", self.min_gain, "must be >= 1")
         _require(self.min_points >= 1, "motion.min_points", self.min_points, "must be >= 1")
+        _require(0 <= self.max_sideways_deg <= 90, "motion.max_sideways_deg", self.max_sideways_deg, "must be in [0, 90]")
 
 
 @dataclass(frozen=True)
@@ -406,7 +414,7 @@ def _build(cls: type, name: str, value: Any) -> Any:
     if unknown:
         raise LabelingConfigError(f"{name}.{unknown[0]}", value[unknown[0]], "unknown field")
     kwargs = {k: _unjson(v) for k, v in value.items()}
-    for name in ("lane_heading_classes", "heading_fit_classes"):
+    for name in ("lane_heading_classes", "heading_fit_classes", "along_heading_classes"):
         if name in kwargs:
             kwargs[name] = tuple(kwargs[name])
     return cls(**kwargs)

@@ -29,7 +29,7 @@ from cm3d_pipeline.labeling.mask_points import mask_point_groups
 from cm3d_pipeline.labeling.medoid import medoid_index
 from cm3d_pipeline.labeling.motion import ObjectMotion, compensate, estimate_motion
 from cm3d_pipeline.labeling.priors import ShapePriors
-from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, facing, lshape_axes
+from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, facing, lshape_axes, visible_long_axis
 from cm3d_pipeline.sensors.records import CameraInfo, Keyframe
 
 if TYPE_CHECKING:
@@ -200,12 +200,28 @@ def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPo
         if len(now) >= motion_config.min_points:
             motion = estimate_motion(now[:, :2], *past.near(now[:, :2].mean(axis=0), radius + max_speed * past.max_lag_s),
                                      motion_config, max_speed)
+            if motion.moving and cls in motion_config.along_heading_classes and _sideways(now[:, :2], motion, lwh, motion_config):
+                motion = ObjectMotion(np.zeros(2), False, motion.gain)
         if motion.moving:
             p = p.copy()
             p[:, :2] = compensate(p[:, :2], lag, motion.velocity)
     seed = _medoid(p, config)
     bottom = float(ground.height_at(seed[None, :2])[0]) if ground is not None else float(p[:, 2].min())
     return ObjectPoints(seed, bottom, _near(p, seed, radius)[:, :2], motion)
+
+
+def _sideways(now_xy: NDArray, motion: ObjectMotion, lwh: NDArray, config: MotionConfig) -> bool:
+    """Whether a vehicle's motion runs more than config.max_sideways_deg off the long side its keyframe points show.
+
+    Vehicles drive along their length; a sideways match is one with a neighbour (on the real AV2
+    snippet a parked car of 189 points matched a passing car's trail at 17 m/s across its length).
+    Points that do not show which side is long (a rear face) let the motion stand.
+    """
+    axis = visible_long_axis(lshape_axes(now_xy), lwh[0], lwh[1])
+    if axis is None:
+        return False
+    off = abs(wrap_angle(2 * (np.arctan2(motion.velocity[1], motion.velocity[0]) - axis))) / 2
+    return bool(off > np.deg2rad(config.max_sideways_deg))
 
 
 def _medoid(p: NDArray, config: LiftConfig) -> NDArray:

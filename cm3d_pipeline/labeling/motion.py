@@ -5,13 +5,14 @@ for the static world and smears moving objects: a car driving at 10 m/s appears 
 itself in a sweep 0.1 s old. For one object, its keyframe-sweep points (time lag 0) and the past
 sweeps' points around it (ground removed) are rasterised in BEV, blurred by one cell, and
 cross-correlated (FFT) per sweep: C_k(s) = sum_x A(x + s) B_k(x). The velocity maximises
-sum_k C_k(v * lag_k) over a grid of velocities up to `max_speed_mps` (one cell of the oldest
-sweep apart; `max_speed_mps` per class), refined by a parabola through the neighbours of the peak. Compensation moves a
-past point p to p + v * lag (lag = t_keyframe - t_sweep), so the object's points stack up.
-An object counts as moving only when the best match beats the zero-motion match by `min_gain`,
-the speed is at least `min_speed_mps` and the peak is not on the edge of the search (a match
-with something else beyond the class's plausible speed); otherwise its velocity is 0 and its
-points stay.
+sum_k C_k(v * lag_k) over a grid of velocities one cell of the oldest sweep apart, up to
+`max_speed_mps` (per class), refined by a parabola through the neighbours of the peak.
+Compensation moves a past point p to p + v * lag (lag = t_keyframe - t_sweep), so the object's
+points stack up. An object counts as moving only when the best match beats the zero-motion match
+by `min_gain`, the speed is at least `min_speed_mps` and the peak lies within the class's
+plausible speed (the disc of radius `max_speed_mps`, not just the square grid around it: on the
+real AV2 snippet a parked motorcycle matched a neighbour at 20.6 m/s in a corner of that square);
+a peak beyond it is a match with something else. Otherwise its velocity is 0 and its points stay.
 """
 
 from __future__ import annotations
@@ -84,11 +85,14 @@ def estimate_motion(now_xy: NDArray, past_xy: NDArray, past_lag_s: NDArray, conf
     zero = float(_score(maps, lags, np.zeros(1), np.zeros(1), cell, n)[0])
     r, c = np.unravel_index(int(np.argmax(score)), score.shape)
     best = float(score[r, c])
-    v = np.array([grid[c] + _parabola(score[r, c - 1:c + 2]) * step if 0 < c < len(grid) - 1 else grid[c],
-                  grid[r] + _parabola(score[r - 1:r + 2, c]) * step if 0 < r < len(grid) - 1 else grid[r]])
     gain = best / zero if zero > 0 else (np.inf if best > 0 else 1.0)
-    on_edge = r in (0, len(grid) - 1) or c in (0, len(grid) - 1)  # the peak lies beyond the plausible speeds
-    if on_edge or gain < config.min_gain or np.hypot(*v) < config.min_speed_mps:
+    # A peak beyond the class's plausible speed (outside the disc, or on the rim of the square grid)
+    # is a match with something else: the object is left static, not given the runner-up inside.
+    implausible = np.hypot(grid[c], grid[r]) > max(max_speed_mps, step) or r in (0, len(grid) - 1) or c in (0, len(grid) - 1)
+    if implausible or gain < config.min_gain:
+        return ObjectMotion(np.zeros(2), False, float(gain))
+    v = np.array([grid[c] + _parabola(score[r, c - 1:c + 2]) * step, grid[r] + _parabola(score[r - 1:r + 2, c]) * step])
+    if np.hypot(*v) < config.min_speed_mps:
         return ObjectMotion(np.zeros(2), False, float(gain))
     return ObjectMotion(v, True, float(gain))
 

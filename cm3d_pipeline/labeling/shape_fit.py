@@ -81,16 +81,26 @@ def choose_heading(fit: AxesFit, length_m: float, width_m: float, reference_yaw_
     Returns:
         yaw in (-pi, pi].
     """
-    e1, e2 = fit.extents_m
-    short_side = min(length_m, width_m)
-    if max(e1, e2) > short_side + _ELONGATED_MARGIN_M and max(length_m, width_m) > short_side:
-        long_axis = fit.yaw_rad if e1 >= e2 else fit.yaw_rad + np.pi / 2
-    else:  # the visible part does not say which side is the long one: the reference decides
+    long_axis = visible_long_axis(fit, length_m, width_m)
+    if long_axis is None:  # the visible part does not say which side is the long one: the reference decides
         d1 = abs(wrap_angle(2 * (fit.yaw_rad - reference_yaw_rad))) / 2
         d2 = abs(wrap_angle(2 * (fit.yaw_rad + np.pi / 2 - reference_yaw_rad))) / 2
         long_axis = fit.yaw_rad if d1 <= d2 else fit.yaw_rad + np.pi / 2
     axis = long_axis if length_m >= width_m else long_axis + np.pi / 2
     return float(facing(axis, reference_yaw_rad))
+
+
+def visible_long_axis(fit: AxesFit, length_m: float, width_m: float) -> float | None:
+    """Yaw (mod pi) of the object's long side when its visible extent says which one it is, else None.
+
+    It does when one fitted extent exceeds the prior's short side by 0.4 m (and the prior is
+    elongated); a rear face alone or a few points do not.
+    """
+    e1, e2 = fit.extents_m
+    short_side = min(length_m, width_m)
+    if max(e1, e2) > short_side + _ELONGATED_MARGIN_M and max(length_m, width_m) > short_side:
+        return fit.yaw_rad if e1 >= e2 else fit.yaw_rad + np.pi / 2
+    return None
 
 
 def facing(axis_yaw_rad: float | NDArray, reference_yaw_rad: float | NDArray) -> NDArray:

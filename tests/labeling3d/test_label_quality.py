@@ -16,7 +16,7 @@ from cm3d_pipeline.labeling.bev import bev_boxes
 from cm3d_pipeline.labeling.config import GroundConfig, LabelingConfig, MotionConfig, ablation_configs
 from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, match_bev
 from cm3d_pipeline.labeling.ground import estimate_ground
-from cm3d_pipeline.labeling.lifting import lift_frame
+from cm3d_pipeline.labeling.lifting import cuboids_from_point_groups, lift_frame
 from cm3d_pipeline.labeling.motion import compensate, estimate_motion
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, lshape_axes
@@ -134,6 +134,41 @@ def test_lifted_boxes_carry_velocities_and_static_ones_stay_still(frame_data) ->
     off = lift_frame(masks, points, geometry, lanes, PRIORS, CONFIG.lift, ground=CONFIG.ground,
                      motion=MotionConfig(enabled=False)).boxes
     assert not np.any(off.column("vx").to_numpy())
+
+
+def _car_faces(centre: np.ndarray, rng: np.random.Generator, l: float = 4.5, w: float = 1.9) -> np.ndarray:
+    """(75, 3) points on the rear and one side of a car along x at centre (what a sensor sees), 1 m up."""
+    rear = np.column_stack([np.full(25, -l / 2), np.linspace(-w / 2, w / 2, 25)])
+    side = np.column_stack([np.linspace(-l / 2, l / 2, 50), np.full(50, -w / 2)])
+    xy = centre[:2] + np.concatenate([rear, side]) + rng.normal(0, 0.02, (75, 2))
+    return np.column_stack([xy, np.ones(75)])
+
+
+def test_a_match_beyond_the_plausible_speed_or_sideways_leaves_the_object_static(frame_data) -> None:
+    """A match outside the class's speed disc, or across a vehicle's length, is a neighbour, not its motion."""
+    rng = np.random.default_rng(3)
+    car = _car_faces(np.zeros(3), rng)[:, :2]
+    lag = np.full(len(car), 0.1)
+    config = MotionConfig()
+    along = estimate_motion(car, car - [10.0, 10.0] * lag[:, None], lag, config, 20.0)  # 14 m/s: within the disc
+    assert along.moving and np.hypot(*(along.velocity - [10.0, 10.0])) < 1.0
+    corner = estimate_motion(car, car - [15.0, 15.0] * lag[:, None], lag, config, 20.0)  # 21 m/s: in the square's corner
+    assert not corner.moving and not corner.velocity.any()
+
+    _, _, _, geometry, _ = frame_data
+    now = _car_faces(np.r_[geometry.ego_xy + [15.0, 0.0], 0.0], rng)
+
+    def lifted_velocity(v: tuple[float, float]) -> np.ndarray:
+        past = now.copy()
+        past[:, :2] -= np.asarray(v) * 0.1
+        pts = np.concatenate([now, past])
+        time_lag = np.r_[np.zeros(len(now)), np.full(len(past), 0.1)]
+        boxes = cuboids_from_point_groups(pts, [np.arange(len(pts))], ["car"], np.ones(1), geometry, None, PRIORS,
+                                          CONFIG.lift, time_lag=time_lag, motion=CONFIG.motion)
+        return np.array([boxes.column("vx")[0].as_py(), boxes.column("vy")[0].as_py()])
+
+    assert np.hypot(*(lifted_velocity((8.0, 0.0)) - [8.0, 0.0])) < 1.0  # along its length: driving
+    assert not lifted_velocity((0.0, 8.0)).any()  # across its length: a match with a neighbour
 
 
 def test_lshape_fit_recovers_yaw_centre_and_length_axis() -> None:
