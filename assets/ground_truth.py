@@ -20,7 +20,7 @@ def ground_truth_boxes(
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
-                table = log.keyframe(index).annotations if log.info.has_annotations else None
+                table = log.annotations(index)  # the annotation topic alone: no points or images
                 out[key] = table if table is not None else empty_boxes()
     counts = Counter(c for t in out.values() for c in t.column("class").to_pylist())
     context.add_output_metadata({

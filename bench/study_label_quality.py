@@ -122,7 +122,7 @@ def score(logs: list[Path], masks: dict, config: LabelingConfig) -> dict[str, fl
     for p in logs:
         with SceneLog(p) as log:
             scene_preds = label_scene(log, masks, config)
-            scene_gts = [log.keyframe(i).annotations for i in range(log.num_keyframes)]
+            scene_gts = [log.annotations(i) for i in range(log.num_keyframes)]
             for pr, g in zip(scene_preds, scene_gts):
                 if pr.num_rows:
                     b_err, h_err = matched_errors(pr, g)

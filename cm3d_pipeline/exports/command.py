@@ -113,5 +113,5 @@ def _ground_truth(store: LabelStore, scene: str, manifest: dict, log_dir: str | 
                        f"{scene}_gt.json")
         return None
     with SceneLog(as_path(log_dir) / f"{scene}.mcap") as log:
-        tables = [log.keyframe(i).annotations for i in range(log.num_keyframes)]
+        tables = [log.annotations(i) for i in range(log.num_keyframes)]
     return pa.concat_tables([t for t in tables if t is not None])

@@ -297,6 +297,23 @@ class SceneLog:
                 poses[t] = _transform(msg)
         return self._pose(poses, ref.lidar_timestamp_ns), {c: self._pose(poses, t) for c, t in cams.items()}
 
+    def annotations(self, index: int) -> pa.Table | None:
+        """The ground-truth boxes of keyframe `index` alone (BOX_SCHEMA, global frame), as `keyframe` gives them.
+
+        Reads only the annotation topic at the keyframe's LiDAR time, for stages that need the
+        ground truth but not the points or images. None when the log carries no ground truth.
+
+        Raises:
+            SensorLogError: index out of range, or the keyframe's ground-truth message is missing or corrupt.
+        """
+        if not 0 <= index < self.num_keyframes:
+            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
+        if not self.info.has_annotations:
+            return None
+        t = self.info.keyframes[index].lidar_timestamp_ns
+        msg = next((m for _, time, m in self._messages([topics.ANNOTATIONS], t, t + 1) if time == t), None)
+        return self._parse_annotations(msg, index, t)
+
     def sweeps(self, index: int, num_sweeps: int, direction: SweepDirection = "past") -> list[LidarSweep]:
         """The keyframe's sweep plus up to num_sweeps - 1 neighbours (past or future), nearest first.
 

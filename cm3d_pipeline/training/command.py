@@ -209,7 +209,7 @@ def _ground_truth(reader: Any, scenes: list[str]) -> Any:
         log = reader.log(scene)
         if not log.info.has_annotations:
             raise TrainingDataError(f"--gt-out: scene {scene} ({log.path}) has no ground-truth annotations")
-        tables += [log.keyframe(i).annotations for i in range(log.num_keyframes)]
+        tables += [log.annotations(i) for i in range(log.num_keyframes)]
     return pa.concat_tables([t for t in tables if t is not None])
 
 

@@ -49,6 +49,15 @@ def test_sweeps_past_and_future_use_their_own_poses(tiny: Path) -> None:
         assert len(log.sweeps(0, 5, "past")) == 1  # nothing before the first sweep
 
 
+def test_annotations_alone_equal_those_of_the_full_keyframe_read(tiny: Path) -> None:
+    with SceneLog(tiny) as log:
+        for k in range(log.num_keyframes):
+            alone, full = log.annotations(k), log.keyframe(k).annotations
+            assert alone.num_rows == 1 and alone.equals(full)
+        with pytest.raises(SensorLogError, match="keyframe 3 does not exist"):
+            log.annotations(3)
+
+
 def test_keyframe_out_of_range_names_the_file(tiny: Path) -> None:
     with SceneLog(tiny) as log, pytest.raises(SensorLogError, match="keyframe 3 does not exist"):
         log.keyframe(3)
