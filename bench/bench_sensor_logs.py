@@ -1,7 +1,8 @@
 """Benchmark: synthetic-scene generation and MCAP keyframe reads (ours vs plain mcap loops).
 
 Generates one synthetic scene at nuScenes-like density (6 cameras 1600x900 JPEG, 10 Hz sweeps),
-then reads every keyframe (sweep + 6 images + poses + ground truth) three ways:
+then reads every keyframe (sweep + 6 images + poses + ground truth) three ways (and, for the
+stages that need less, its poses alone and its ground truth alone):
   ours        SceneLog.keyframe(i) in random order (index lookups, one chunk window each);
   sequential  one plain `mcap` iter_decoded_messages() pass over the whole file, collecting
               the keyframes' messages (the best a non-indexed reader can do, all keyframes at once);
@@ -82,6 +83,8 @@ def main() -> None:
             open_s = best_of(lambda: SceneLog(path).close())
             ours_s = best_of(ours)
             sweeps3_s = best_of(lambda: [log.sweeps(int(i), 3) for i in order])
+            poses_s = best_of(lambda: [log.keyframe_poses(int(i)) for i in order])
+            annotations_s = best_of(lambda: [log.annotations(int(i)) for i in order])
             decode_s = best_of(lambda: [log.decode_image(img) for img in log.keyframe(0).images.values()], repeats=2)
             seq_s = best_of(lambda: plain_pass(path, times, log))
             naive_one_s = best_of(lambda: plain_pass(path, {next(iter(times))}, log), repeats=2)
@@ -96,6 +99,9 @@ def main() -> None:
         "ours_keyframes_per_s": round(n / ours_s, 1),
         "ours_ms_per_keyframe": round(ours_s / n * 1e3, 1),
         "ours_3_sweeps_ms_per_keyframe": round(sweeps3_s / n * 1e3, 1),
+        "ours_poses_alone_ms_per_keyframe": round(poses_s / n * 1e3, 2),
+        "ours_annotations_alone_ms_per_keyframe": round(annotations_s / n * 1e3, 2),
+        "ratio_keyframe_vs_annotations_alone": round(ours_s / annotations_s, 1),
         "jpeg_decode_ms_per_image": round(decode_s / 6 * 1e3, 1),
         "plain_sequential_keyframes_per_s": round(n / seq_s, 1),
         "plain_naive_random_keyframes_per_s": round(n / naive_s, 2),

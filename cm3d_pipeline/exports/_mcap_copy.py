@@ -9,10 +9,9 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from cm3d_pipeline.sensors.writer import CHUNK_SIZE_BYTES  # as the sensor-log writer: zstd, its chunks, all indexes
 from cm3d_pipeline.storage import as_path, open_for_reading
 
-# As the cm3d sensor-log writer (docs/sensor-log-format.md): zstd, 4 MiB chunks, all indexes.
-CHUNK_SIZE = 4 << 20
 
 
 def copy_with_channel(
@@ -47,7 +46,7 @@ def copy_with_channel(
         reader = make_reader(f_in)
         header = reader.get_header()
         summary = reader.get_summary()
-        writer = Writer(f_out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer = Writer(f_out, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
         writer.start(profile=header.profile, library=f"{LIBRARY_IDENTIFIER} (cm3d export)")
         schema_ids: dict[int, int] = {0: 0}
         for schema in summary.schemas.values():

@@ -31,6 +31,11 @@ _F32 = fm.PackedElementFieldNumericType.Float32
 # micro-radians): real calibrations are rigid to float precision (~1e-7), never exactly.
 POSE_TOLERANCE_M = 1e-3
 POSE_TOLERANCE_RAD = 1e-5
+# Chunks of 512 KiB: a read decompresses every chunk its time window touches, so smaller chunks
+# make a keyframe's poses or ground truth alone cheap (bench_sensor_logs at nuScenes size: poses
+# 7.3 -> 2.4 ms, ground truth 8.4 -> 2.1 ms, the whole keyframe 9.2 -> 5.5 ms against 4 MiB
+# chunks) at the same file size (JPEG and points dominate it, not chunk overhead).
+CHUNK_SIZE_BYTES = 1 << 19
 
 
 def _stamp(timestamp_ns: int) -> fm.Timestamp:
@@ -85,7 +90,7 @@ class SceneLogWriter:
         T_ego_from_lidar: NDArray,
         description: str = "",
         overwrite: bool = False,
-        chunk_size: int = 4 << 20,
+        chunk_size: int = CHUNK_SIZE_BYTES,
     ) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:

@@ -21,6 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from cm3d_pipeline.sensors import topics
 from cm3d_pipeline.sensors.reader import DecoderFactory
+from cm3d_pipeline.sensors.writer import CHUNK_SIZE_BYTES
 
 FAULT_KINDS: tuple[str, ...] = ("truncated", "bit_flip", "dropped_topic", "nan_points", "corrupt_jpeg", "zero_byte",
                                 "growing", "bad_name")
@@ -38,7 +39,7 @@ def rewrite_log(src: Path, dst: Path, *, drop: Callable[[str], bool] = lambda to
     with open(src, "rb") as f_in, open(dst, "wb") as f_out:
         reader = make_reader(f_in, decoder_factories=[DecoderFactory()])
         header, summary = reader.get_header(), reader.get_summary()
-        writer = Writer(f_out, chunk_size=4 << 20, compression=CompressionType.ZSTD)
+        writer = Writer(f_out, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
         writer.start(profile=header.profile, library=header.library)
         schema_ids = {0: 0}
         for schema in summary.schemas.values():
