@@ -278,7 +278,7 @@ class SceneLog:
         """The ego poses of keyframe `index` alone: at its LiDAR time and at each of its images' times.
 
         Reads only the pose topic, for stages that need a keyframe's geometry but not its
-        points or images (about a quarter of `keyframe`'s cost at nuScenes size).
+        points or images (2.4 ms against 5.6 for `keyframe` at nuScenes size, bench_sensor_logs).
 
         Returns:
             (T_global_from_ego at the LiDAR timestamp, {camera: T_global_from_ego at its image time}).
