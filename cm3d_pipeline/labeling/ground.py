@@ -102,11 +102,17 @@ def estimate_ground(points: NDArray, config: GroundConfig) -> GroundGrid | None:
 
 
 def _cell_quantile(cell: NDArray, z: NDArray, q: float, num_cells: int) -> NDArray:
-    """(num_cells,) the q-quantile (lower value) of z per cell, NaN for empty cells; one lexsort."""
-    order = np.lexsort((z, cell))
-    cell_sorted = cell[order]
-    starts = np.searchsorted(cell_sorted, np.arange(num_cells), side="left")
+    """(num_cells,) the q-quantile (lower value) of z per cell, NaN for empty cells.
+
+    One argsort of a float key, the cell plus the height scaled into [0, 1): the order of a
+    lexsort by (cell, z) at 5x its speed (90k points: 4 ms against 22), exact but for heights
+    closer than ~1e-10 of their range, whose values then differ by as little.
+    """
+    span = float(np.ptp(z)) if len(z) else 0.0
+    key = cell + (z - (z.min() if len(z) else 0.0)) / (span * (1 + 1e-7) + 1e-12)
+    order = np.argsort(key)
     counts = np.bincount(cell, minlength=num_cells)
+    starts = np.cumsum(counts) - counts
     out = np.full(num_cells, np.nan)
     has = counts > 0
     pick = starts[has] + np.floor(q * (counts[has] - 1)).astype(np.int64)

@@ -66,6 +66,18 @@ def test_ground_grid_follows_a_slope_under_a_parked_van() -> None:
     assert estimate_ground(np.zeros((0, 3)), GroundConfig()) is None
 
 
+def test_the_per_cell_height_quantile_is_numpys_lower_quantile_of_each_cell() -> None:
+    from cm3d_pipeline.labeling.ground import _cell_quantile
+
+    rng = np.random.default_rng(5)
+    cell = rng.integers(0, 50, 2000)
+    z = np.round(rng.normal(0.0, 1.5, 2000), 2)  # rounded: ties within a cell
+    got = _cell_quantile(cell, z, 0.1, 60)
+    want = np.array([np.quantile(z[cell == c], 0.1, method="lower") if np.any(cell == c) else np.nan for c in range(60)])
+    np.testing.assert_array_equal(got, want)
+    assert np.isnan(got[50:]).all()
+
+
 def test_ground_aware_bottoms_and_the_paper_lowest_point(frame_data) -> None:
     frame, masks, points, geometry, lanes = frame_data
     gt = frame.annotations
