@@ -108,12 +108,13 @@ def _cell_quantile(cell: NDArray, z: NDArray, q: float, num_cells: int) -> NDArr
     lexsort by (cell, z) at 5x its speed (90k points: 4 ms against 22), exact but for heights
     closer than ~1e-10 of their range, whose values then differ by as little.
     """
-    span = float(np.ptp(z)) if len(z) else 0.0
-    key = cell + (z - (z.min() if len(z) else 0.0)) / (span * (1 + 1e-7) + 1e-12)
+    out = np.full(num_cells, np.nan)
+    if not len(z):
+        return out
+    key = cell + (z - z.min()) / (float(np.ptp(z)) * (1 + 1e-7) + 1e-12)
     order = np.argsort(key)
     counts = np.bincount(cell, minlength=num_cells)
     starts = np.cumsum(counts) - counts
-    out = np.full(num_cells, np.nan)
     has = counts > 0
     pick = starts[has] + np.floor(q * (counts[has] - 1)).astype(np.int64)
     out[has] = z[order][pick]

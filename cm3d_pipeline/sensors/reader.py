@@ -233,9 +233,7 @@ class SceneLog:
             SensorLogError: index out of range, or the keyframe's sweep, pose, image or calibration
                 is missing or corrupt.
         """
-        if not 0 <= index < self.num_keyframes:
-            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
-        ref = self.info.keyframes[index]
+        ref = self._keyframe_ref(index)
         times = {ref.lidar_timestamp_ns} | {t for t in ref.camera_timestamps_ns.values() if t is not None}
         cams = [c for c, t in ref.camera_timestamps_ns.items() if t is not None]
         wanted = [topics.LIDAR, topics.TF, topics.ANNOTATIONS]
@@ -286,9 +284,7 @@ class SceneLog:
         Raises:
             SensorLogError: index out of range, or a pose is missing.
         """
-        if not 0 <= index < self.num_keyframes:
-            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
-        ref = self.info.keyframes[index]
+        ref = self._keyframe_ref(index)
         cams = {c: t for c, t in ref.camera_timestamps_ns.items() if t is not None}
         times = {ref.lidar_timestamp_ns, *cams.values()}
         poses: dict[int, NDArray] = {}
@@ -306,11 +302,9 @@ class SceneLog:
         Raises:
             SensorLogError: index out of range, or the keyframe's ground-truth message is missing or corrupt.
         """
-        if not 0 <= index < self.num_keyframes:
-            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
+        t = self._keyframe_ref(index).lidar_timestamp_ns
         if not self.info.has_annotations:
             return None
-        t = self.info.keyframes[index].lidar_timestamp_ns
         msg = next((m for _, time, m in self._messages([topics.ANNOTATIONS], t, t + 1) if time == t), None)
         return self._parse_annotations(msg, index, t)
 
@@ -322,9 +316,7 @@ class SceneLog:
         """
         if num_sweeps < 1:
             raise ValueError(f"num_sweeps must be >= 1, got {num_sweeps}")
-        if not 0 <= index < self.num_keyframes:
-            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
-        t0 = self.info.keyframes[index].lidar_timestamp_ns
+        t0 = self._keyframe_ref(index).lidar_timestamp_ns
         all_times = sorted(self.info.sweep_timestamps_ns)
         if direction == "past":
             chosen = [t for t in all_times if t <= t0][::-1][:num_sweeps]
@@ -401,6 +393,12 @@ class SceneLog:
         self.close()
 
     # -- decoding helpers ---------------------------------------------------------------------
+    def _keyframe_ref(self, index: int) -> KeyframeRef:
+        """The index entry of keyframe `index`; a SensorLogError naming the file when it does not exist."""
+        if not 0 <= index < self.num_keyframes:
+            raise SensorLogError(self.path, f"keyframe {index} does not exist (the scene has {self.num_keyframes})")
+        return self.info.keyframes[index]
+
     def _pose(self, poses: dict[int, NDArray], t: int) -> NDArray:
         if t not in poses:
             raise SensorLogError(self.path, "no map->ego pose at this sensor timestamp", topic=topics.TF, timestamp_ns=t)

@@ -33,7 +33,7 @@ POSE_TOLERANCE_M = 1e-3
 POSE_TOLERANCE_RAD = 1e-5
 # Chunks of 512 KiB: a read decompresses every chunk its time window touches, so smaller chunks
 # make a keyframe's poses or ground truth alone cheap (bench_sensor_logs at nuScenes size: poses
-# 7.3 -> 2.4 ms, ground truth 8.4 -> 2.1 ms, the whole keyframe 9.2 -> 5.5 ms against 4 MiB
+# 7.5 -> 2.4 ms, ground truth 8.8 -> 2.2 ms, the whole keyframe 9.3 -> 5.6 ms against 4 MiB
 # chunks) at the same file size (JPEG and points dominate it, not chunk overhead).
 CHUNK_SIZE_BYTES = 1 << 19
 
