@@ -72,15 +72,15 @@ def run_ablation(
 
     out_dir = Path(out_dir)
     rows = rows or ablation_configs()
-    instance = ablation_instance(out_dir)
     seconds: dict[str, float] = {}
-    for name, config in rows.items():
-        start = time.perf_counter()
-        resources = {"detector": _with(detector, synonym_prompts=config.synonym_prompts), "segmenter": _with(segmenter)}
-        run_scenes(instance, log_dir, row_label_root(out_dir, name), scenes, resources=resources,
-                   labeling_overrides=flat_overrides(config), log_level="WARNING")
-        seconds[name] = round(time.perf_counter() - start, 1)
-        logger.info("ablation %s labelled in %.1f s", name, seconds[name])
+    with ablation_instance(out_dir) as instance:
+        for name, config in rows.items():
+            start = time.perf_counter()
+            resources = {"detector": _with(detector, synonym_prompts=config.synonym_prompts), "segmenter": _with(segmenter)}
+            run_scenes(instance, log_dir, row_label_root(out_dir, name), scenes, resources=resources,
+                       labeling_overrides=flat_overrides(config), log_level="WARNING")
+            seconds[name] = round(time.perf_counter() - start, 1)
+            logger.info("ablation %s labelled in %.1f s", name, seconds[name])
     return collect_table(out_dir, list(rows), seconds=seconds)
 
 

@@ -63,14 +63,14 @@ def run(args: argparse.Namespace) -> int:
     logs = generate_scenes(log_dir, args.scenes, seed=args.seed, config=config)
     print(f"generated {len(logs)} synthetic scenes in {time.perf_counter() - start:.1f} s -> {log_dir}")
 
-    instance = dg.DagsterInstance.from_config(str(dagster_home))
     # ORACLE detections: ground truth projected with 5 % box noise, 10 % misses, a few false positives.
     models = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
                                      oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
               "segmenter": Segmenter(backend=args.segmenter, grabcut_crop_px=128)}
     save_resource_settings(out, detector=models["detector"], segmenter=models["segmenter"])  # for `CM3D_HOME=out dagster dev`
     start = time.perf_counter()
-    results = run_scenes(instance, log_dir, label_dir, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
+    with dg.DagsterInstance.from_config(str(dagster_home)) as instance:
+        results = run_scenes(instance, log_dir, label_dir, resources=models, log_level="DEBUG" if args.verbose else "WARNING")
     print(f"labeled {sum(r.num_frames for r in results)} keyframes through Dagster in {time.perf_counter() - start:.1f} s "
           f"(2D detector: ORACLE, projected ground truth with noise); runs in the instance at {dagster_home}")
     store = LabelStore(label_dir)

@@ -63,13 +63,14 @@ def run(args: argparse.Namespace) -> int:
     home, defaulted = instance_home()  # created when missing, telemetry off when new
     if defaulted:
         print(f"DAGSTER_HOME is not set: using {home}")
-    instance = dg.DagsterInstance.get()
     models = {"detector": Detector2D(backend=args.detector, weights=args.detector_weights, device=args.device),
               "segmenter": Segmenter(backend=args.segmenter, weights=args.segmenter_weights, device=args.device),
               "labeling": labeling}
     start = time.perf_counter()
-    results = run_scenes(instance, log_dir, label_dir, scenes, resources=models, log_level="DEBUG" if args.verbose else "WARNING",
-                         keep_going=True)
+    with dg.DagsterInstance.get() as instance:  # disposed before the summary: no storage work left at exit
+        results = run_scenes(instance, log_dir, label_dir, scenes, resources=models,
+                             log_level="DEBUG" if args.verbose else "WARNING", keep_going=True)
+        instance_root = instance.root_directory
     store = LabelStore(label_dir)
     done = [r for r in results if r.error is None]
     print(f"labeled {sum(r.num_frames for r in done)} keyframes of {len(done)} scenes in "
@@ -91,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             line += "; no ground truth"
         print(line + f"; {result.seconds:.1f} s")
-    print(f"runs in the Dagster instance at {instance.root_directory}; browse: dagster dev -w workspace.yaml")
+    print(f"runs in the Dagster instance at {instance_root}; browse: dagster dev -w workspace.yaml")
     failed = [r.scene for r in results if r.error is not None]
     if failed:
         print(f"{len(failed)} of {len(results)} scenes failed ({', '.join(failed)}); the others are labeled", file=sys.stderr)

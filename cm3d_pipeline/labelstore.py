@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.paths import SCENE_NAME_RULE, valid_scene_name
-from cm3d_pipeline.storage import StoragePath, as_path, existing_with_suffixes, list_dir, open_for_reading
+from cm3d_pipeline.storage import StoragePath, as_path, existing_with_suffixes, is_remote, list_dir, open_for_reading
 
 SCENE_LEVEL = "scene"
 UNPARTITIONED = "all"
@@ -49,6 +49,25 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def read_parquet(path: StoragePath) -> pa.Table:
+    """A Parquet file as a table whose memory Arrow owns, so that no Arrow thread frees Python objects.
+
+    Arrow reads ahead on its own I/O threads and releases those buffers later, on those threads.
+    A buffer that wraps Python memory (a Python file object's reads, `bytes`) needs the GIL to be
+    released, and one released while the interpreter shuts down aborts the process (SIGABRT at
+    exit, apache/arrow#34314; also with pre_buffer=False). So a local file is opened natively and
+    a remote one is read whole (label files are small: one request) and copied into Arrow memory.
+    """
+    if not is_remote(path):
+        with pa.OSFile(str(path), "rb") as f:
+            return pq.read_table(f)
+    with open_for_reading(path) as f:
+        data = f.read()
+    sink = pa.BufferOutputStream()
+    sink.write(data)
+    return pq.read_table(pa.BufferReader(sink.getvalue()))
 
 
 def _short(text: str) -> str:
@@ -107,9 +126,9 @@ class LabelStore:
         if path is None:
             raise LabelStoreError(f"{where}: nothing stored under {self._stem(asset, scene, frame)}.*; materialize it first")
         try:
+            if path.suffix == ".parquet":
+                return read_parquet(path)
             with open_for_reading(path) as f:
-                if path.suffix == ".parquet":
-                    return pq.read_table(f)
                 if path.suffix == ".json":
                     return json.loads(f.read())
                 if path.suffix == ".npy":

@@ -46,24 +46,24 @@ def run(args: argparse.Namespace) -> int:
     log_dir = paths.log_dir()
     found, scenes = select_scenes(log_dir, args.scenes)
     instance_home()
-    instance = dg.DagsterInstance.get()
     counts = {}
     for scene in scenes:
         with SceneLog(found[scene].path) as log:
             counts[scene] = log.num_keyframes
-    register_scene_partitions(instance, counts)
     everything = [*d.ALL_ASSETS, *ASSET_CHECKS]
     resources = d.build_resources()
     quiet = {"loggers": {"console": {"config": {"log_level": "DEBUG" if args.verbose else "WARNING"}}}}
-    for scene in scenes:
-        if scene_level:
-            dg.materialize(everything, selection=scene_level, instance=instance, resources=resources, partition_key=scene,
-                           run_config=quiet)
-        if per_frame:
-            dg.materialize(everything, selection=per_frame, instance=instance, resources=resources,
-                           tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet)
-        print(f"{scene}: materialized {', '.join(a.key.path[-1] for a in scene_level + per_frame) or 'nothing'} "
-              f"over {counts[scene]} keyframes")
+    with dg.DagsterInstance.get() as instance:  # disposed on return: no storage work left at exit
+        register_scene_partitions(instance, counts)
+        for scene in scenes:
+            if scene_level:
+                dg.materialize(everything, selection=scene_level, instance=instance, resources=resources, partition_key=scene,
+                               run_config=quiet)
+            if per_frame:
+                dg.materialize(everything, selection=per_frame, instance=instance, resources=resources,
+                               tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet)
+            print(f"{scene}: materialized {', '.join(a.key.path[-1] for a in scene_level + per_frame) or 'nothing'} "
+                  f"over {counts[scene]} keyframes")
     if others:
         print(f"not run here (not per scene): {', '.join(others)}; run them with "
               f"dagster asset materialize -m cm3d_pipeline.definitions --select {','.join(others)}")

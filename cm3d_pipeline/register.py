@@ -31,9 +31,10 @@ def run(args: argparse.Namespace) -> int:
             counts[scene] = log.num_keyframes
     if os.environ.get("DAGSTER_HOME"):
         prepare_instance_home(os.environ["DAGSTER_HOME"])  # created when missing, telemetry off when new
-    instance = dg.DagsterInstance.get()
-    register_scene_partitions(instance, counts)
+    with dg.DagsterInstance.get() as instance:
+        register_scene_partitions(instance, counts)
+        instance_root = instance.root_directory
     for scene, n in counts.items():
         print(f"{scene}: {n} keyframes -> partitions 000|{scene} ... {n - 1:03d}|{scene}")
-    print(f"registered {len(counts)} scenes from {log_dir} in the Dagster instance at {instance.root_directory}")
+    print(f"registered {len(counts)} scenes from {log_dir} in the Dagster instance at {instance_root}")
     return 0
