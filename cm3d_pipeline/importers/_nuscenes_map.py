@@ -57,6 +57,12 @@ class ExpansionMaps:
             logger.info("no map expansion at %s; the log gets no lanes", path)
             self._cache[location] = None
             return None
+        try:
+            import nuscenes.map_expansion.arcline_path_utils  # noqa: F401  (the reference arcline discretisation)
+        except ImportError:
+            logger.warning("%s: lanes need nuscenes-devkit (pip install 'cm3d[nuscenes]'); the log gets no lanes", path)
+            self._cache[location] = None
+            return None
         lanes = [(lane, lane.points_xyz[:, :2].min(0), lane.points_xyz[:, :2].max(0)) for lane in read_lanes(path)]
         self._cache[location] = lanes
         return lanes

@@ -30,11 +30,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--max-image-offset-ms", type=float, default=100.0, metavar="MS",
                    help="use a camera image for a keyframe only within this time of its sweep (default 100)")
 
-    p = sub.add_parser("nuscenes", help="a nuScenes dataroot, via nuscenes-devkit (one log per scene)",
-                       description="Import scenes of a nuScenes dataroot with the official devkit.")
+    p = sub.add_parser("nuscenes", help="a nuScenes dataroot or extract (one log per scene)",
+                       description="Import scenes of a nuScenes dataroot, or of an extract as it comes (missing sweep "
+                                   "files and attribute/visibility/log/map tables are warnings); lanes from the map "
+                                   "expansion need nuscenes-devkit.")
     p.add_argument("src", type=Path, metavar="DATAROOT", help="folder holding <version>/, samples/, sweeps/, maps/")
     _common(p)
-    p.add_argument("--version", default="v1.0-mini", help="table version folder (default v1.0-mini)")
+    p.add_argument("--version", default=None,
+                   help="table folder, e.g. v1.0-mini, v1.0-trainval, v1.0-mini-extract (default: the only folder of "
+                        "DATAROOT holding scene.json)")
     p.add_argument("--scenes", default=None, type=_names, metavar="NAMES",
                    help="comma-separated scene names, e.g. scene-0061,scene-0103 (default: all)")
     p.add_argument("--no-map", action="store_true", help="do not write lanes from the map expansion")

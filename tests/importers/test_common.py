@@ -91,7 +91,7 @@ def test_cli_parses_each_format() -> None:
     args = _parser().parse_args(["av2", "SRC", "--out", "LOGS", "--keyframe-every", "5", "--overwrite"])
     assert (args.import_format, args.src, args.out, args.keyframe_every, args.overwrite) == ("av2", Path("SRC"), Path("LOGS"), 5, True)
     args = _parser().parse_args(["nuscenes", "ROOT", "--out", "LOGS", "--scenes", "scene-0061, scene-0103"])
-    assert args.scenes == ["scene-0061", "scene-0103"] and args.version == "v1.0-mini" and not args.no_map
+    assert args.scenes == ["scene-0061", "scene-0103"] and args.version is None and not args.no_map  # None: the only table folder
     with pytest.raises(SystemExit):
         _parser().parse_args(["av2", "SRC", "--out", "LOGS", "--keyframe-every", "0"])
     with pytest.raises(SystemExit):

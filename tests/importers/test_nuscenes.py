@@ -1,22 +1,27 @@
-"""`cm3d import nuscenes` through the real nuscenes-devkit, on a tiny dataroot the test writes."""
+"""`cm3d import nuscenes` on a tiny dataroot the test writes, whole and as extracts come; the devkit as reference."""
 
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cm3d_pipeline.errors import DatasetError, MissingExtraError
+from cm3d_pipeline.errors import DatasetError
 from cm3d_pipeline.geometry import invert_transform, transform_points
+from cm3d_pipeline.importers._nuscenes_tables import DETECTION_NAMES, NuScenesTables
 from cm3d_pipeline.importers.nuscenes import import_nuscenes
 from cm3d_pipeline.sensors import SceneLog
 from tests.importers import tiny_nuscenes as tn
 from tests.importers.roundtrip import pinhole, point_counts, project_through_log
 
-pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit is not installed")
+
+
+def _devkit():
+    return pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit is not installed (the reference)")
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +87,7 @@ def test_cameras_project_like_the_dataset_calibration(imported: dict[str, Path],
 
 
 def test_lanes_from_the_map_expansion(imported: dict[str, Path]) -> None:
+    _devkit()  # lanes are discretised with the devkit's arcline code
     with SceneLog(imported["scene-0001"]) as log:
         lanes = {lane.lane_id: lane for lane in log.lanes}
     assert {k: v.kind for k, v in lanes.items()} == {"lane-1": "lane", "conn-1": "lane_connector"}  # lane-far cropped
@@ -107,12 +113,12 @@ def test_scene_selection_and_no_map(tiny: tn.TinyNuScenes, tmp_path: Path) -> No
         import_nuscenes(tiny.dataroot, tmp_path, version=tn.VERSION, scenes=["scene-9999"])
 
 
-def test_missing_table_or_lidar_file_fails_without_output(tmp_path: Path) -> None:
+def test_missing_table_or_keyframe_lidar_file_fails_without_output(tmp_path: Path) -> None:
     tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
     out = tmp_path / "out"
-    lidar = tiny.lidar_files[3]
-    lidar.unlink()
-    with pytest.raises(DatasetError, match=rf"{lidar.name}: file listed in .*sample_data\.json is missing"):
+    keyframe_lidar = tiny.lidar_files[10]  # sample 1 of scene-0001
+    keyframe_lidar.unlink()
+    with pytest.raises(DatasetError, match=rf"{keyframe_lidar.name}: file listed in .*sample_data\.json is missing"):
         import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
     (tiny.dataroot / tn.VERSION / "sample_annotation.json").unlink()
     with pytest.raises(DatasetError, match=r"sample_annotation\.json: required nuScenes table is missing"):
@@ -120,6 +126,83 @@ def test_missing_table_or_lidar_file_fails_without_output(tmp_path: Path) -> Non
     with pytest.raises(DatasetError, match="no such nuScenes table folder"):
         import_nuscenes(tiny.dataroot, out, version="v1.0-trainval")
     assert not out.exists() or not any(out.iterdir())
+
+
+def _make_extract(tiny: tn.TinyNuScenes, version: str) -> int:
+    """Turn the tiny dataroot into an extract as they come: tables in `version`/, no attribute,
+    visibility, log or map table, no sweep files (keyframe LiDAR only). Returns the sweeps removed."""
+    (tiny.dataroot / tn.VERSION).rename(tiny.dataroot / version)
+    for table in ("attribute", "visibility", "log", "map"):
+        (tiny.dataroot / version / f"{table}.json").unlink()
+    removed = 0
+    for path in tiny.lidar_files:
+        if "/sweeps/" in path.as_posix():
+            path.unlink()
+            removed += 1
+    return removed
+
+
+def test_an_extract_as_it_comes_imports_with_one_warning_per_missing_part(
+        imported: dict[str, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=True)
+    removed = _make_extract(tiny, "v1.0-mini-extract")
+    with caplog.at_level(logging.WARNING):
+        results = import_nuscenes(tiny.dataroot, tmp_path / "out")  # the only table folder is found
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    for table in ("attribute", "visibility", "log", "map"):
+        assert sum(f"optional nuScenes table {table}.json is missing" in w for w in warnings) == 1, warnings
+    assert sum("sweep files listed in" in w for w in warnings) == 2  # one per scene
+    assert any(f"scene scene-0001: {removed - 9} of 21 LIDAR_TOP sweep files" in w for w in warnings), warnings
+    assert len(warnings) == 6, warnings
+    assert [(r.keyframes, r.sweeps, r.images, r.boxes, r.lanes) for r in results] == [(3, 3, 18, 6, 0), (2, 2, 12, 0, 0)]
+    for scene in ("scene-0001", "scene-0002"):
+        with SceneLog(imported[scene]) as full, SceneLog(tmp_path / "out" / f"{scene}.mcap") as extract:
+            assert [kf.token for kf in extract.info.keyframes] == [kf.token for kf in full.info.keyframes]
+            assert list(extract.info.sweep_timestamps_ns) == [kf.lidar_timestamp_ns for kf in full.info.keyframes]
+            assert extract.info.cameras == full.info.cameras
+            for index in range(full.num_keyframes):
+                a, b = full.keyframe(index), extract.keyframe(index)
+                np.testing.assert_array_equal(a.sweep.points, b.sweep.points)
+                np.testing.assert_array_equal(a.sweep.T_global_from_ego, b.sweep.T_global_from_ego)
+                assert {c: a.images[c].data for c in a.images} == {c: b.images[c].data for c in b.images}
+                if a.annotations is None:
+                    assert b.annotations is None
+                    continue
+                want, got = a.annotations.to_pydict(), b.annotations.to_pydict()
+                assert got.pop("attribute") == [""] * len(want.pop("attribute"))  # no attribute table
+                assert got == want
+
+
+def test_the_tables_read_as_the_devkit_reads_them(tiny: tn.TinyNuScenes) -> None:
+    nusc = _devkit().NuScenes(version=tn.VERSION, dataroot=str(tiny.dataroot), verbose=False)
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    tables = NuScenesTables(tiny.dataroot, tn.VERSION)
+    for ann in nusc.sample_annotation:
+        np.testing.assert_array_equal(tables.box_velocity(ann["token"]), nusc.box_velocity(ann["token"]))
+        assert tables.get("sample_annotation", ann["token"])["category_name"] == ann["category_name"]
+    for sample in nusc.sample:
+        ours = tables.get("sample", sample["token"])
+        assert ours["data"] == sample["data"] and ours["anns"] == sample["anns"]
+    for sd in nusc.sample_data:
+        ours = tables.get("sample_data", sd["token"])
+        assert (ours["channel"], ours["sensor_modality"]) == (sd["channel"], sd["sensor_modality"])
+    names = set(DETECTION_NAMES) | {"animal", "vehicle.emergency.police", "movable_object.debris", "static_object.bicycle_rack"}
+    assert {n: DETECTION_NAMES.get(n) for n in names} == {n: category_to_detection_name(n) for n in names}
+
+
+def test_a_dangling_token_names_the_table_and_the_record(tmp_path: Path) -> None:
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
+    table = tiny.dataroot / tn.VERSION / "sample_annotation.json"
+    rows = json.loads(table.read_text())
+    rows[0]["instance_token"] = "inst-nope"
+    table.write_text(json.dumps(rows))
+    with pytest.raises(DatasetError, match=r"instance\.json: no record with token 'inst-nope' \(referenced by sample_annotation ann-car-0\)"):
+        import_nuscenes(tiny.dataroot, tmp_path / "out", version=tn.VERSION)
+    (tiny.dataroot / "v1.0-other").mkdir()
+    (tiny.dataroot / "v1.0-other" / "scene.json").write_text("[]")
+    with pytest.raises(DatasetError, match=r"several table folders: v1\.0-mini, v1\.0-other\); pass --version"):
+        import_nuscenes(tiny.dataroot, tmp_path / "out")
 
 
 def test_a_sweep_in_another_layout_than_declared_is_refused_not_misread(tmp_path: Path) -> None:
@@ -141,7 +224,10 @@ def test_a_sweep_in_another_layout_than_declared_is_refused_not_misread(tmp_path
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_missing_devkit_names_the_extra(tiny: tn.TinyNuScenes, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "nuscenes.nuscenes", None)  # as if the package were not installed
-    with pytest.raises(MissingExtraError, match=r"cm3d\[nuscenes\]"):
-        import_nuscenes(tiny.dataroot, tmp_path, version=tn.VERSION)
+def test_without_the_devkit_the_import_works_and_only_lanes_are_left_out(
+        tiny: tn.TinyNuScenes, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.setitem(sys.modules, "nuscenes.map_expansion.arcline_path_utils", None)  # as if not installed
+    with caplog.at_level(logging.WARNING):
+        (result,) = import_nuscenes(tiny.dataroot, tmp_path, version=tn.VERSION, scenes=["scene-0001"])
+    assert (result.keyframes, result.boxes, result.lanes) == (3, 6, 0)
+    assert any("lanes need nuscenes-devkit (pip install 'cm3d[nuscenes]')" in r.getMessage() for r in caplog.records)
