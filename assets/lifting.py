@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow as pa
 
 from assets._frames import frames_by_scene
-from assets.partitions import frame_asset
+from assets.partitions import SCENE_FRAMES, frame_asset, frame_partition_key
 from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
@@ -26,6 +26,7 @@ from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame
 from cm3d_pipeline.labeling.nms3d import nms_3d
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labeling.records import MASK_SCHEMA
+from cm3d_pipeline.labeling.tracks import refine_log_scene
 from resources.labeling import LabelingSettings
 from resources.models import Segmenter
 from resources.sensor_logs import SensorLogStore
@@ -125,44 +126,62 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
     return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling, "segmenter": segmenter}))
 
 
-@frame_asset(GROUP, code_version="4", deps=["fusion_calibration"])
+@frame_asset(GROUP, code_version="5", deps=["fusion_calibration"],
+             nms_cuboids=dg.AssetIn(partition_mapping=SCENE_FRAMES), bev_boxes=dg.AssetIn(partition_mapping=SCENE_FRAMES))
 def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSettings, label_store: LabelStoreRoot,
-                        scene_manifest: dict[str, dict], nms_cuboids: dict[str, pa.Table],
+                        sensor_logs: SensorLogStore, scene_manifest: dict[str, dict], nms_cuboids: dict[str, pa.Table],
                         bev_boxes: dict[str, pa.Table]) -> dg.Output:
-    """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global).
+    """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global),
+    then refined over the whole scene (tracks, one box per static object, persistence).
 
     A keyframe without camera images gets its LiDAR-only boxes instead, class "object"
     (`fusion.label_lidar_only_frames`). The LiDAR-only scores are calibrated by the
     `fusion_calibration` asset when it is materialized (and `fusion.use_calibration` is on),
     else left as they are: a refit marks this stage stale. Unmatched LiDAR-only boxes are kept
-    as proposals classed by shape (`fusion.keep_unmatched_lidar`).
+    as proposals classed by shape (`fusion.keep_unmatched_lidar`). The last step uses every
+    keyframe of the scene (its inputs are all frames of each requested frame's scene, so a change
+    in one keyframe marks the scene's labels stale): `tracks.*`, labeling/tracks.py.
     """
     config = labeling.config()
     cfg = config.fusion
     artifact = label_store.store.find("fusion_calibration") if cfg.use_calibration else None
     calibration = load_calibration(artifact) if artifact is not None else ScoreCalibration()
-    lidar_only = _lidar_only_keys(context, scene_manifest) if cfg.label_lidar_only_frames else set()
     priors = load_shape_priors(config.lift.shape_priors)
     out: dict[str, pa.Table] = {}
     stats: Counter = Counter()
-    for key, boxes in nms_cuboids.items():
-        lidar = bev_boxes.get(key, empty_boxes())
-        result = lidar_only_labels(lidar, calibration) if key in lidar_only else fuse_boxes(boxes, lidar, calibration, cfg, priors)
-        out[key] = result.boxes
-        stats.update(result.stats)
+    for scene, frames in frames_by_scene(context, scene_manifest).items():
+        manifest = scene_manifest[scene]
+        keys = [str(frame_partition_key(scene, i)) for i in range(manifest["num_keyframes"])]
+        lidar_only = _lidar_only_frames(manifest) if cfg.label_lidar_only_frames else set()
+        fused = []
+        for index, key in enumerate(keys):
+            if key not in nms_cuboids:
+                stats["frames_without_cuboids"] += 1
+                fused.append(empty_boxes())
+                continue
+            lidar = bev_boxes.get(key, empty_boxes())
+            result = (lidar_only_labels(lidar, calibration) if index in lidar_only
+                      else fuse_boxes(nms_cuboids[key], lidar, calibration, cfg, priors))
+            fused.append(result.boxes)
+            stats.update(result.stats)
+        if config.tracks.enabled:
+            with sensor_logs.open(scene) as log:
+                refined = refine_log_scene(log, fused, config, priors, LaneIndex.build(log.lanes, config.lift.lane_step_m))
+            fused = refined.boxes
+            stats.update({f"tracks.{k}": v for k, v in refined.stats.items()})
+        for key, index in frames:
+            out[key] = fused[index]
     context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
                                  "fusion": dg.MetadataValue.json(dict(stats)), "enabled": cfg.enabled,
+                                 "tracks": config.tracks.enabled,
                                  "calibration": dg.MetadataValue.json(calibration.to_dict())})
     return versioned_output(context, out, stage_settings("fused_pseudo_labels", {"labeling": labeling}))
 
 
-def _lidar_only_keys(context: dg.AssetExecutionContext, manifests: dict[str, dict]) -> set[str]:
-    """Requested partitions whose keyframe has no camera image (manifest `images_per_keyframe` 0)."""
-    keys = set()
-    for scene, frames in frames_by_scene(context, manifests).items():
-        images = manifests[scene].get("images_per_keyframe")
-        keys.update(key for key, index in frames if images is not None and images[index] == 0)
-    return keys
+def _lidar_only_frames(manifest: dict) -> set[int]:
+    """Keyframes whose manifest says they have no camera image (`images_per_keyframe` 0)."""
+    images = manifest.get("images_per_keyframe")
+    return {i for i, n in enumerate(images or []) if n == 0}
 
 
 LIFTING_ASSETS = [lidar_sweeps, frame_cuboids, nms_cuboids, bev_boxes, fused_pseudo_labels]

@@ -19,6 +19,12 @@ FRAMES = dg.MultiPartitionsDefinition({"scene": SCENES, "frame": FRAME_KEYS})
 # A frame asset's scene-level inputs: all frames of a scene <-> that scene.
 SCENE_OF_FRAME = dg.MultiToSingleDimensionPartitionMapping(partition_dimension_name="scene")
 
+# A frame asset's inputs from every frame of its own scene (the scene-level step of fused_pseudo_labels).
+SCENE_FRAMES = dg.MultiPartitionMapping({
+    "scene": dg.DimensionPartitionMapping("scene", dg.IdentityPartitionMapping()),
+    "frame": dg.DimensionPartitionMapping("frame", dg.AllPartitionMapping()),
+})
+
 # Every per-frame labeling stage carries this tag: `dagster asset materialize --select "tag:cm3d/frame_stage"`.
 FRAME_STAGE_TAG = "cm3d/frame_stage"
 

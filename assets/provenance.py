@@ -53,7 +53,9 @@ def segmenter_identity(segmenter: Segmenter) -> dict[str, Any]:
 
 # The LabelingConfig sections each 3D stage reads.
 SECTIONS = {"lidar_sweeps": ("sweeps",), "frame_cuboids": ("lift", "ground", "motion"), "nms_cuboids": ("nms",),
-            "bev_boxes": ("bev",), "fused_pseudo_labels": ("fusion",)}
+            "bev_boxes": ("bev",),
+            # fusion, then the scene step: tracks, and the motion, lane and prior settings it reads
+            "fused_pseudo_labels": ("fusion", "tracks", "motion", "lift", "sweeps")}
 
 
 def stage_settings(asset: str, resources: dict[str, Any]) -> dict[str, Any]:
@@ -72,8 +74,6 @@ def stage_settings(asset: str, resources: dict[str, Any]) -> dict[str, Any]:
         settings: dict[str, Any] = {name: config[name] for name in SECTIONS[asset]}
         if asset == "bev_boxes" and config["bev"]["backend"] == "sam":  # SAM3D: the model's weights too
             settings["segmenter"] = segmenter_identity(resources.get("segmenter") or Segmenter())
-        if asset == "fused_pseudo_labels":  # the proposals are classed by the shape priors
-            settings["shape_priors"] = config["lift"]["shape_priors"]
         return settings
     return {}
 

@@ -39,6 +39,7 @@ from cm3d_pipeline.labeling.lanes import LaneIndex  # noqa: E402
 from cm3d_pipeline.labeling.lifting import FrameGeometry, lift_frame  # noqa: E402
 from cm3d_pipeline.labeling.nms3d import nms_3d  # noqa: E402
 from cm3d_pipeline.labeling.priors import load_shape_priors  # noqa: E402
+from cm3d_pipeline.labeling.tracks import refine_log_scene  # noqa: E402
 from cm3d_pipeline.scenes import build_manifest  # noqa: E402
 from cm3d_pipeline.sensors.reader import SceneLog  # noqa: E402
 
@@ -47,15 +48,18 @@ HEADING_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "ba
 
 
 def cached_masks(logs: list[Path], cache: Path, detector: str, grabcut_crop_px: int, oracle_noise: float,
-                 oracle_miss_rate: float, segmenter: str = "grabcut") -> dict[tuple[str, int], pa.Table]:
+                 oracle_miss_rate: float, segmenter: str = "grabcut", oracle_min_lidar_points: int = 5
+                 ) -> dict[tuple[str, int], pa.Table]:
     """camera_masks of every keyframe, computed once (oracle or coco-ssd + GrabCut) and cached."""
     from resources.models import Detector2D, Segmenter
 
     key = f"{detector}_{segmenter}_{grabcut_crop_px}_{oracle_noise}_{oracle_miss_rate}_" + "_".join(p.stem for p in logs)
+    key += f"_min{oracle_min_lidar_points}" if oracle_min_lidar_points != 5 else ""
     path = cache / f"masks_{zlib.crc32(key.encode())}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())
-    det = Detector2D(backend=detector, oracle_noise=oracle_noise, oracle_miss_rate=oracle_miss_rate, oracle_min_lidar_points=5).build()
+    det = Detector2D(backend=detector, oracle_noise=oracle_noise, oracle_miss_rate=oracle_miss_rate,
+                     oracle_min_lidar_points=oracle_min_lidar_points).build()
     seg = Segmenter(backend=segmenter, grabcut_crop_px=grabcut_crop_px).build()
     out = {}
     for p in logs:
@@ -91,7 +95,7 @@ def label_scene(log: SceneLog, masks: dict[tuple[str, int], pa.Table], config: L
         nmsed = nms_3d(lifted, config.nms.thresholds_m2) if config.nms.enabled else lifted
         lidar = bev_boxes(points, geo.T_global_from_lidar, config.bev, scene=log.scene, frame=i, timestamp_ns=geo.timestamp_ns).boxes
         out.append(fuse_boxes(nmsed, lidar, ScoreCalibration(), config.fusion, priors).boxes)
-    return out
+    return refine_log_scene(log, out, config, priors, lanes).boxes
 
 
 def matched_errors(pred: pa.Table, gt: pa.Table, max_distance_m: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
@@ -152,16 +156,22 @@ def main() -> None:
     ap.add_argument("--keyframes", type=int, default=6)
     ap.add_argument("--nuscenes", type=Path, default=None, help="a nusc-sample folder: study the real keyframe instead")
     ap.add_argument("--av2", type=Path, default=None, help="an AV2 log or split folder: study its annotated sweeps instead")
+    ap.add_argument("--logs", type=Path, default=None,
+                    help="a folder of imported cm3d logs (e.g. `cm3d import nuscenes` of scene-0523): study them instead")
     ap.add_argument("--detector", default="oracle", choices=("oracle", "coco-ssd"))
     ap.add_argument("--segmenter", default="grabcut", choices=("grabcut", "box"))
     ap.add_argument("--grabcut-crop-px", type=int, default=128)
     ap.add_argument("--oracle-noise", type=float, default=0.05, help="oracle box noise (the ablation's 0.05; 0 = exact boxes)")
     ap.add_argument("--oracle-miss-rate", type=float, default=0.1)
+    ap.add_argument("--oracle-min-lidar-points", type=int, default=5,
+                    help="the oracle boxes objects with this many LiDAR points (5; `cm3d label`'s default is 1)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/cm3d_study_cache"))
     ap.add_argument("--rows", default="", help="comma-separated row names (default: all)")
     ap.add_argument("--out", default="label_quality", help="results name under bench/results (default label_quality)")
     args = ap.parse_args()
-    if args.nuscenes:
+    if args.logs:
+        logs = sorted(args.logs.glob("*.mcap"))
+    elif args.nuscenes:
         from cm3d_pipeline.importers.nusc_sample import import_nusc_sample
 
         logs = [Path(r.path) for r in import_nusc_sample(args.nuscenes, args.cache / "nusc", overwrite=True)]
@@ -178,7 +188,7 @@ def main() -> None:
             logs = [Path(p) for p in generate_scenes(folder, args.synthetic, seed=0,
                                                      config=SynthConfig().with_overrides(num_keyframes=args.keyframes))]
     masks = cached_masks(logs, args.cache, args.detector, args.grabcut_crop_px, args.oracle_noise, args.oracle_miss_rate,
-                         args.segmenter)
+                         args.segmenter, args.oracle_min_lidar_points)
     rows = study_rows()
     wanted = [r for r in args.rows.split(",") if r] or list(rows)
     table = {}

@@ -31,10 +31,29 @@ NMS_THRESHOLDS_M2 = {
 }
 
 
+# The tallest plausible object per class (m), for the deepest a 2D box's height allows
+# (lift.box_depth): road-user heights as they come (vans, lorries at the 4 m road limit,
+# delineator posts), not one dataset's.
+BOX_DEPTH_MAX_HEIGHT_M = {
+    "car": 2.3, "truck": 4.5, "bus": 4.6, "trailer": 4.6, "construction_vehicle": 4.6, "pedestrian": 2.1,
+    "motorcycle": 2.0, "bicycle": 2.0, "traffic_cone": 1.4, "barrier": 1.4,
+}
+
+
 # Fastest plausible speed per class (m/s) for the motion search; cones and barriers never move.
 MAX_SPEED_MPS = {
     "car": 20.0, "truck": 20.0, "bus": 20.0, "trailer": 20.0, "construction_vehicle": 10.0,
     "motorcycle": 20.0, "bicycle": 10.0, "pedestrian": 3.0,
+}
+
+
+# Largest distance (m) between a track's predicted centre and a keyframe's box for them to be
+# the same object: CenterPoint's nuScenes tracking distances for keyframes 0.5 s apart (car 4,
+# truck 4, bus 5.5, trailer 3, motorcycle 13, bicycle 3); pedestrians 1.5 instead of 1 and the
+# static classes 2, since lifted centres scatter more than a trained detector's (0.3-0.5 m).
+TRACK_MAX_DISTANCE_M = {
+    "car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "construction_vehicle": 3.0, "pedestrian": 1.5,
+    "motorcycle": 13.0, "bicycle": 3.0, "traffic_cone": 2.0, "barrier": 2.0, "object": 2.0,
 }
 
 
@@ -186,6 +205,13 @@ class LiftConfig:
             points (the side facing the ego) instead of pushing the medoid along the ray.
         fit_radius_m: points farther than this plus the prior's half diagonal from the medoid
             are left out of the fit (mask leakage onto the background).
+        box_depth: switch; keep of each mask's points those no deeper than its 2D box height
+            allows for the class's tallest plausible height `box_depth_max_height_m` (pinhole:
+            depth <= fy * height / box pixels), so the background a mask takes in does not pull
+            the box away (labeling/mask_points.keep_box_depth).
+        box_depth_max_height_m: per class, the tallest plausible object; classes not listed are
+            not filtered.
+        box_depth_tolerance: the depth limit is raised by this factor (the 2D box's own error).
     """
 
     min_depth_m: float = 2.3
@@ -209,10 +235,16 @@ class LiftConfig:
     lane_agreement_deg: float = 30.0
     centre_fit: bool = True
     fit_radius_m: float = 0.5
+    box_depth: bool = True
+    box_depth_max_height_m: dict[str, float] = field(default_factory=lambda: dict(BOX_DEPTH_MAX_HEIGHT_M))
+    box_depth_tolerance: float = 0.25
 
     def __post_init__(self) -> None:
         _require(0 <= self.lane_agreement_deg <= 90, "lift.lane_agreement_deg", self.lane_agreement_deg, "must be in [0, 90]")
         _require(self.fit_radius_m >= 0, "lift.fit_radius_m", self.fit_radius_m, "must be >= 0")
+        _require(self.box_depth_tolerance >= 0, "lift.box_depth_tolerance", self.box_depth_tolerance, "must be >= 0")
+        bad = {k: v for k, v in self.box_depth_max_height_m.items() if not v > 0}
+        _require(not bad, "lift.box_depth_max_height_m", bad, "heights must be > 0 m")
         _require(self.min_depth_m >= 0, "lift.min_depth_m", self.min_depth_m, "must be >= 0")
         _require(self.erosion_kernel_px >= 1, "lift.erosion_kernel_px", self.erosion_kernel_px, "must be >= 1")
         _require(self.erosion_iterations >= 0, "lift.erosion_iterations", self.erosion_iterations, "must be >= 0")
@@ -331,6 +363,59 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class TrackConfig:
+    """Labels that use the whole scene (the last step of fused_pseudo_labels, labeling/tracks.py).
+
+    Attributes:
+        enabled: switch; associate each keyframe's labels with the scene's tracks (Hungarian
+            matching per class group on BEV centre distance after a constant-velocity
+            prediction), fill `track_id`, give every box of a track the track's class, and give
+            moving tracks their velocity (a linear fit over `velocity_window_s` around each box)
+            and, for the classes that move along their heading, the heading of their motion.
+        max_distance_m: per class, the matching distance around the predicted centre; a track
+            seen once (no velocity yet) may also move up to its class's `motion.max_speed_mps`.
+        max_gap_keyframes: a track unseen for more keyframes than this ends.
+        velocity_window_s: half-width of the time window of each box's velocity fit.
+        min_travel_m: a track is moving when its fitted speed is at least `motion.min_speed_mps`
+            and its fitted travel over the track is at least this (one box's centre noise does not
+            make a parked car move).
+        static_boxes: switch; a track that does not move gets one box in the global frame fitted
+            to all its observations (its points of every keyframe in the world frame, the L-shape
+            fit on their union, the longer of the visible extent and the class prior per side),
+            written back to every keyframe it is seen in.
+        point_margin_m: the points of an observation are those within its box grown by this.
+        traffic_facing: switch; a static vehicle with no map lane near faces the way the nearest
+            observed traffic runs (the scene's moving tracks and the ego's path within
+            `lift.lane_max_distance_m`, along its axis within `lift.lane_agreement_deg`): the map
+            lane's rule with lanes the scene itself shows.
+        persistence: switch; a track seen in one keyframe only whose score is below
+            `min_single_score` is dropped, and a gap of up to `max_gap_keyframes` inside a track is
+            filled by interpolation (source "track_interpolated", the lower neighbouring score).
+        min_single_score: that score.
+    """
+
+    enabled: bool = True
+    max_distance_m: dict[str, float] = field(default_factory=lambda: dict(TRACK_MAX_DISTANCE_M))
+    max_gap_keyframes: int = 1
+    velocity_window_s: float = 1.5
+    min_travel_m: float = 1.0
+    static_boxes: bool = True
+    point_margin_m: float = 0.3
+    traffic_facing: bool = True
+    persistence: bool = True
+    min_single_score: float = 0.3
+
+    def __post_init__(self) -> None:
+        bad = {k: v for k, v in self.max_distance_m.items() if not v > 0}
+        _require(not bad, "tracks.max_distance_m", bad, "distances must be > 0 m")
+        _require(self.max_gap_keyframes >= 0, "tracks.max_gap_keyframes", self.max_gap_keyframes, "must be >= 0")
+        _require(self.velocity_window_s > 0, "tracks.velocity_window_s", self.velocity_window_s, "must be > 0")
+        _require(self.min_travel_m >= 0, "tracks.min_travel_m", self.min_travel_m, "must be >= 0")
+        _require(self.point_margin_m >= 0, "tracks.point_margin_m", self.point_margin_m, "must be >= 0")
+        _require(0 <= self.min_single_score <= 1, "tracks.min_single_score", self.min_single_score, "must be in [0, 1]")
+
+
+@dataclass(frozen=True)
 class LabelingConfig:
     """Every parameter and ablation switch of the 3D stages.
 
@@ -338,6 +423,7 @@ class LabelingConfig:
         synonym_prompts: ablation switch read by the 2D stage (prompt synonyms); recorded here
             so one config regenerates a whole ablation row.
         sweeps, ground, motion, lift, nms, bev, fusion: the stage configs.
+        tracks: the scene-level step (tracks, one box per static object, persistence).
     """
 
     synonym_prompts: bool = True
@@ -348,6 +434,7 @@ class LabelingConfig:
     nms: NmsConfig = field(default_factory=NmsConfig)
     bev: BevConfig = field(default_factory=BevConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable dict (tuples become lists, inf becomes the string "inf")."""
@@ -356,7 +443,8 @@ class LabelingConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "LabelingConfig":
         """Inverse of to_dict; unknown keys raise LabelingConfigError."""
-        parts = {"sweeps": SweepConfig, "ground": GroundConfig, "motion": MotionConfig, "lift": LiftConfig, "nms": NmsConfig, "bev": BevConfig, "fusion": FusionConfig}
+        parts = {"sweeps": SweepConfig, "ground": GroundConfig, "motion": MotionConfig, "lift": LiftConfig, "nms": NmsConfig, "bev": BevConfig, "fusion": FusionConfig,
+                 "tracks": TrackConfig}
         kwargs: dict[str, Any] = {}
         for key, value in data.items():
             if key == "synonym_prompts":
@@ -383,7 +471,9 @@ class LabelingConfig:
 
 # The switches beyond the paper, in the order the ablation adds them after the paper's rows.
 BEYOND_PAPER_STEPS = (("+ground", "ground.enabled"), ("+motion", "motion.enabled"), ("+heading_fit", "lift.heading_fit"),
-                      ("+centre_fit", "lift.centre_fit"), ("+lidar_proposals", "fusion.keep_unmatched_lidar"))
+                      ("+centre_fit", "lift.centre_fit"), ("+box_depth", "lift.box_depth"),
+                      ("+lidar_proposals", "fusion.keep_unmatched_lidar"), ("+tracks", "tracks.enabled"), ("+static_boxes", "tracks.static_boxes"),
+                      ("+traffic_facing", "tracks.traffic_facing"), ("+persistence", "tracks.persistence"))
 
 
 def ablation_configs() -> dict[str, LabelingConfig]:

@@ -25,7 +25,7 @@ from cm3d_pipeline.labeling.accumulate import lidar_to_global
 from cm3d_pipeline.labeling.config import GroundConfig, LiftConfig, MotionConfig
 from cm3d_pipeline.labeling.ground import GroundGrid, estimate_ground
 from cm3d_pipeline.labeling.lanes import LaneIndex
-from cm3d_pipeline.labeling.mask_points import mask_point_groups
+from cm3d_pipeline.labeling.mask_points import keep_box_depth, mask_point_groups
 from cm3d_pipeline.labeling.medoid import medoid_index
 from cm3d_pipeline.labeling.motion import ObjectMotion, compensate, estimate_motion
 from cm3d_pipeline.labeling.priors import ShapePriors
@@ -344,7 +344,7 @@ def cuboids_from_point_groups(
         "length": lwh[:, 0], "width": lwh[:, 1], "height": lwh[:, 2], "yaw": yaw,
         "vx": velocity[:, 0], "vy": velocity[:, 1],
         "source": SOURCE, "heading_source": sources, "num_points": np.array([len(g) for g in groups], dtype=np.int64),
-        "attribute": [_attribute(c, o.motion.moving) for c, o in zip(classes, objects)],
+        "attribute": [box_attribute(c, o.motion.moving) for c, o in zip(classes, objects)],
     })
 
 
@@ -361,7 +361,7 @@ def _motion_headings(objects: list[ObjectPoints], yaw: NDArray, sources: list[st
     return yaw, sources
 
 
-def _attribute(cls: str, moving: bool) -> str:
+def box_attribute(cls: str, moving: bool) -> str:
     """The nuScenes attribute of a lifted box: moving vehicles and cyclists say so."""
     if moving and cls in MOVING_ATTRIBUTES:
         return MOVING_ATTRIBUTES[cls]
@@ -406,6 +406,12 @@ def lift_frame(
         return LiftResult(empty_boxes(), reasons)
     points_global = lidar_to_global(points_lidar, geometry.T_global_from_lidar)
     groups, why = mask_point_groups(masks, points_global, geometry.cameras, geometry.T_global_from_ego_at_camera, config)
+    if config.box_depth:
+        heights = np.array([config.box_depth_max_height_m.get(c, np.nan) for c in masks.column("class").to_pylist()],
+                           dtype=np.float64)
+        groups, deep = keep_box_depth(groups, masks, points_global, geometry.cameras, geometry.T_global_from_ego_at_camera,
+                                      heights, config.box_depth_tolerance)
+        why = [w or d for w, d in zip(why, deep)]
     keep = [i for i, g in enumerate(groups) if g is not None]
     reasons.update(w for w in why if w)
     if not keep:

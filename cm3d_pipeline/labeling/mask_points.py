@@ -204,3 +204,44 @@ def mask_point_groups_full_decode(
         v = np.clip(np.floor(uv[idx, 1] * (h / info.height)).astype(np.int64), 0, h - 1)
         groups[i], reasons[i] = _verdict(idx[mask[v, u]], config)
     return groups, reasons
+
+
+_EDGE_PX = 2.0  # a box this close to the image's top or bottom edge is cut off: its height says nothing
+
+
+def keep_box_depth(groups: list[NDArray | None], masks: pa.Table, points_global: NDArray, cameras: dict[str, CameraInfo],
+                   poses_at_camera: dict[str, NDArray], max_heights_m: NDArray, tolerance: float
+                   ) -> tuple[list[NDArray | None], list[str]]:
+    """Each group's points no deeper than its 2D box allows, so that a mask's background (seen
+    through gaps, past the object's edges) does not pull the box away.
+
+    A box h pixels high around an object at most H metres tall lies no deeper than fy * H / h
+    (pinhole; a box around the visible part only is shorter, which allows more depth, never less).
+    A group keeps the points whose camera depth is at most fy * H / h * (1 + tolerance) (the
+    tolerance absorbs the 2D box's own error); with none left it is dropped (reason
+    "no_points_at_box_depth"). A box cut off by the image's top or bottom edge, and a row whose
+    class has no height (NaN), keep their group.
+
+    Args:
+        groups: mask_point_groups' groups (indices into points_global, or None).
+        max_heights_m: (R,) the tallest plausible height of each mask row's class.
+    """
+    out, reasons = list(groups), [""] * len(groups)
+    pts = np.asarray(points_global, dtype=np.float64)[:, :3]
+    cams = masks.column("camera").to_pylist()
+    cols = masks.select(["y1", "y2", "image_height"]).to_pydict()
+    for i, group in enumerate(groups):
+        if group is None or cams[i] not in cameras or cams[i] not in poses_at_camera or not np.isfinite(max_heights_m[i]):
+            continue
+        info, h_img = cameras[cams[i]], float(cols["image_height"][i])
+        y1, y2 = float(cols["y1"][i]), float(cols["y2"][i])
+        if y1 <= _EDGE_PX or y2 >= h_img - _EDGE_PX or y2 - y1 <= 0:
+            continue
+        fy = float(info.K[1, 1]) * h_img / info.height
+        T = T_camera_from_global(info, poses_at_camera[cams[i]])
+        near = pts[group] @ T[2, :3] + T[2, 3] <= fy * float(max_heights_m[i]) / (y2 - y1) * (1 + tolerance)
+        if not near.any():
+            out[i], reasons[i] = None, "no_points_at_box_depth"
+        else:
+            out[i] = group[near]
+    return out, reasons
