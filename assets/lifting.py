@@ -52,7 +52,7 @@ def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, 
     return versioned_output(context, out, stage_settings("lidar_sweeps", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="4", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
+@frame_asset(GROUP, code_version="5", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
 def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
                   scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray],
                   camera_masks: dict[str, pa.Table]) -> dg.Output:
@@ -85,7 +85,7 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
     return versioned_output(context, out, stage_settings("frame_cuboids", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="2", with_manifest=False)
+@frame_asset(GROUP, code_version="3", with_manifest=False)
 def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, frame_cuboids: dict[str, pa.Table]) -> dg.Output:
     """Frame cuboids after per-class circle NMS across cameras (pass-through when switched off)."""
     cfg = labeling.config().nms

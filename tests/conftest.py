@@ -12,6 +12,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("CM3D_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
 NUSC_SAMPLE = SHARED_DATA / "nuscenes-scene0061-kf0"
 AV2_LOG = SHARED_DATA / "av2-7fab2350"
+NUSC_SCENE = SHARED_DATA / "nuscenes-scene0523"
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -31,8 +32,12 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def _require(path: Path) -> Path:
+    """The shared real data at `path`: skips when absent, fails instead under CI=true (CI has it)."""
     if not path.exists():
-        pytest.skip(f"shared real data not found at {path} (set CM3D_SHARED_DATA to its folder)")
+        message = f"shared real data not found at {path} (set CM3D_SHARED_DATA to its folder)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
     return path
 
 
@@ -40,6 +45,12 @@ def _require(path: Path) -> Path:
 def nusc_sample_dir() -> Path:
     """The real nuScenes keyframe (scene-0061, 6 cameras, 69 GT boxes); skips when absent."""
     return _require(NUSC_SAMPLE)
+
+
+@pytest.fixture(scope="session")
+def nusc_scene_dir() -> Path:
+    """The real nuScenes scene-0523 extract (40 keyframes, no sweep files, partial tables); skips when absent."""
+    return _require(NUSC_SCENE)
 
 
 @pytest.fixture(scope="session")

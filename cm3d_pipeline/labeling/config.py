@@ -388,8 +388,8 @@ class TrackConfig:
             observed traffic runs (the scene's moving tracks and the ego's path within
             `lift.lane_max_distance_m`, along its axis within `lift.lane_agreement_deg`): the map
             lane's rule with lanes the scene itself shows.
-        persistence: switch; a track seen in one keyframe only whose score is below
-            `min_single_score` is dropped, and a gap of up to `max_gap_keyframes` inside a track is
+        persistence: switch; a track seen in one keyframe only (of a scene of several) whose
+            score is below `min_single_score` is dropped, and a gap of up to `max_gap_keyframes` inside a track is
             filled by interpolation (source "track_interpolated", the lower neighbouring score).
         min_single_score: that score.
     """

@@ -19,6 +19,8 @@ fused_pseudo_labels, settings `tracks.*`) takes every keyframe's fused labels of
 4. **persistence**: a low-score track seen once is dropped, a short gap inside a track is
    filled by interpolation.
 
+Class-agnostic LiDAR-only labels ("object", keyframes without images) are left as they are.
+
 No Dagster here: the asset passes the keyframes' boxes, times, ego poses and a point reader.
 """
 
@@ -34,6 +36,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes
+from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.geometry import transform_points, wrap_angle
 from cm3d_pipeline.labeling.config import LANE_HEADING_CLASSES, LabelingConfig, LiftConfig, MotionConfig, TrackConfig
 from cm3d_pipeline.labeling.lanes import LaneIndex
@@ -185,7 +188,11 @@ def refine_scene(frames: Sequence[pa.Table], timestamps_ns: Sequence[int], ego_p
     for k in tracks:
         boxes = [{key: cols[f][key][r] for key in cols[f]} for f, r in zip(k.frames, k.rows)]
         cls = k.cls
-        if config.persistence and len(boxes) == 1 and boxes[0]["score"] < config.min_single_score:
+        if cls == AGNOSTIC_CLASS:  # LiDAR-only, class-agnostic labels have no prior to fit: left as they are
+            for f, r, b in zip(k.frames, k.rows, boxes):
+                out[f].append((r, b))
+            continue
+        if config.persistence and len(frames) > 1 and len(boxes) == 1 and boxes[0]["score"] < config.min_single_score:
             stats["dropped_single_low_score"] += 1
             continue
         for b in boxes:
@@ -216,7 +223,7 @@ def refine_scene(frames: Sequence[pa.Table], timestamps_ns: Sequence[int], ego_p
         if not rows:
             tables.append(empty_boxes())
             continue
-        rows.sort(key=lambda rb: (-rb[1]["score"], rb[0]))  # the keyframe's own order among equal scores
+        rows.sort(key=lambda rb: rb[0])  # the keyframe's own order, interpolated boxes last
         tables.append(boxes_table({name: [b[name] for _, b in rows] for name in BOX_SCHEMA.names}))
     return SceneLabels(tables, stats)
 
