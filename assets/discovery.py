@@ -14,9 +14,12 @@ scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its sce
 """
 
 import json
+from typing import TYPE_CHECKING
 
 import dagster as dg
-from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
+
+if TYPE_CHECKING:  # the class dg.define_asset_job returns; Dagster exports the function only
+    from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
 
 from assets.partitions import FRAME_KEYS, SCENES, missing_frame_keys, scene_frame_range_tags
 from cm3d_pipeline.errors import Cm3dError, IncompleteLogError
@@ -35,7 +38,7 @@ def _report(path: object, status: str, problem: str, scene: str | None = None) -
                                metadata={"log": str(path), "status": status, "problem": problem})
 
 
-def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
+def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
     """The discovery sensor, launching `ingest_job` per new or changed scene."""
 
     @dg.sensor(job=ingest_job, minimum_interval_seconds=minimum_interval_seconds, default_status=dg.DefaultSensorStatus.RUNNING)
@@ -90,7 +93,7 @@ def build_scene_log_sensor(ingest_job: UnresolvedAssetJobDefinition, minimum_int
 
     return scene_log_sensor
 
-def build_scene_frames_sensor(frames_job: UnresolvedAssetJobDefinition, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
+def build_scene_frames_sensor(frames_job: "UnresolvedAssetJobDefinition", minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
     """Launch `frames_job` over all frames of each scene whose manifest was materialized.
 
     The cursor is the storage id of the last manifest materialization handled, so every
@@ -120,7 +123,7 @@ def build_scene_frames_sensor(frames_job: UnresolvedAssetJobDefinition, minimum_
     return scene_frames_sensor
 
 
-def build_scene_rollup_sensor(frames_job: UnresolvedAssetJobDefinition, rollup_job: UnresolvedAssetJobDefinition) -> dg.SensorDefinition:
+def build_scene_rollup_sensor(frames_job: "UnresolvedAssetJobDefinition", rollup_job: "UnresolvedAssetJobDefinition") -> dg.SensorDefinition:
     """Launch `rollup_job` for the scene of each successful `frames_job` run."""
 
     @dg.run_status_sensor(run_status=dg.DagsterRunStatus.SUCCESS, monitored_jobs=[frames_job], request_job=rollup_job,

@@ -15,14 +15,22 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import dagster as dg
-from dagster._core.definitions.data_version import CODE_VERSION_TAG, DATA_VERSION_TAG, get_input_data_version_tag
-from dagster._core.events import DagsterEventType
 
 from assets.partitions import frame_partition_key
 from assets.provenance import PROVENANCE_TAG, stage_provenance
 from resources.label_store import split_partition_key
 
 INITIAL = "INITIAL"  # the data version Dagster records for an input never materialized
+# The tags Dagster writes on every materialization (stored strings of its event log, read here
+# without its private modules; tests/pipeline/test_relabel_schedule.py pins them to Dagster's).
+CODE_VERSION_TAG = "dagster/code_version"
+DATA_VERSION_TAG = "dagster/data_version"
+INPUT_DATA_VERSION_TAG_PREFIX = "dagster/input_data_version"
+
+
+def get_input_data_version_tag(input_key: dg.AssetKey) -> str:
+    """The tag holding the data version an input had when this materialization read it."""
+    return f"{INPUT_DATA_VERSION_TAG_PREFIX}/{input_key.to_user_string()}"
 
 
 @dataclass
@@ -51,7 +59,7 @@ def _latest_tags(instance: dg.DagsterInstance, key: dg.AssetKey, tag_keys: list[
     One indexed query for the latest storage id per partition, then the records by storage id in
     chunks (Dagster indexes only the data-version tag for per-partition queries).
     """
-    latest = instance.event_log_storage.get_latest_storage_id_by_partition(key, DagsterEventType.ASSET_MATERIALIZATION)
+    latest = instance.event_log_storage.get_latest_storage_id_by_partition(key, dg.DagsterEventType.ASSET_MATERIALIZATION)
     by_id = {storage_id: partition for partition, storage_id in latest.items()}
     ids = sorted(by_id)
     out: dict[str, dict[str, str]] = {}

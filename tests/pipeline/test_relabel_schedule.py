@@ -169,3 +169,15 @@ def test_after_cm3d_demo_the_code_location_sees_nothing_stale_until_a_stage_chan
 
     assert tick("plain") == {}
     assert tick("bump") == {s: ["fused_pseudo_labels", "nms_cuboids"] for s in SCENES}
+
+
+def test_the_version_tags_read_are_dagsters_own() -> None:
+    """assets.staleness names Dagster's materialization tags itself (no private import at run time)."""
+    from dagster._core.definitions import data_version as dagster_tags
+
+    from assets import staleness
+
+    key = dg.AssetKey(["frame_cuboids"])
+    assert (staleness.CODE_VERSION_TAG, staleness.DATA_VERSION_TAG) == (dagster_tags.CODE_VERSION_TAG, dagster_tags.DATA_VERSION_TAG)
+    assert staleness.get_input_data_version_tag(key) == dagster_tags.get_input_data_version_tag(key)
+
