@@ -153,8 +153,13 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSet
         manifest = scene_manifest[scene]
         keys = [str(frame_partition_key(scene, i)) for i in range(manifest["num_keyframes"])]
         lidar_only = _lidar_only_frames(manifest) if cfg.label_lidar_only_frames else set()
+        # the scene step needs every keyframe fused; without it only the requested ones are
+        wanted = set(range(len(keys))) if config.tracks.enabled else {index for _, index in frames}
         fused = []
         for index, key in enumerate(keys):
+            if index not in wanted:
+                fused.append(empty_boxes())
+                continue
             if key not in nms_cuboids:
                 stats["frames_without_cuboids"] += 1
                 fused.append(empty_boxes())

@@ -230,16 +230,18 @@ def keep_box_depth(groups: list[NDArray | None], masks: pa.Table, points_global:
     pts = np.asarray(points_global, dtype=np.float64)[:, :3]
     cams = masks.column("camera").to_pylist()
     cols = masks.select(["y1", "y2", "image_height"]).to_pydict()
+    depth_rows = {c: T_camera_from_global(cameras[c], poses_at_camera[c])[2] for c in set(cams)
+                  if c in cameras and c in poses_at_camera}  # one transform per camera, not per mask
     for i, group in enumerate(groups):
-        if group is None or cams[i] not in cameras or cams[i] not in poses_at_camera or not np.isfinite(max_heights_m[i]):
+        if group is None or cams[i] not in depth_rows or not np.isfinite(max_heights_m[i]):
             continue
         info, h_img = cameras[cams[i]], float(cols["image_height"][i])
         y1, y2 = float(cols["y1"][i]), float(cols["y2"][i])
         if y1 <= _EDGE_PX or y2 >= h_img - _EDGE_PX or y2 - y1 <= 0:
             continue
         fy = float(info.K[1, 1]) * h_img / info.height
-        T = T_camera_from_global(info, poses_at_camera[cams[i]])
-        near = pts[group] @ T[2, :3] + T[2, 3] <= fy * float(max_heights_m[i]) / (y2 - y1) * (1 + tolerance)
+        row = depth_rows[cams[i]]
+        near = pts[group] @ row[:3] + row[3] <= fy * float(max_heights_m[i]) / (y2 - y1) * (1 + tolerance)
         if not near.any():
             out[i], reasons[i] = None, "no_points_at_box_depth"
         else:

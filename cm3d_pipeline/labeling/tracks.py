@@ -35,7 +35,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes
+from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes, points_in_boxes
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.geometry import transform_points, wrap_angle
 from cm3d_pipeline.labeling.config import LANE_HEADING_CLASSES, LabelingConfig, LiftConfig, MotionConfig, TrackConfig
@@ -290,7 +290,7 @@ class _Evidence:
             return False  # cones and barriers never move
         boxes = [self._box(f, r) for f, r in zip(k.frames, k.rows)]
         own = np.array([[b["vx"] or 0.0, b["vy"] or 0.0] for b in boxes])
-        own_moving = np.hypot(own[:, 0], own[:, 1]) >= max(self.motion.min_speed_mps, 1e-9)
+        own_moving = _moves(own, self.motion)
         t = np.asarray(k.times_s)
         if len(t) < 2 or np.ptp(t) <= 0:
             return bool(own_moving.any())  # seen once: its own motion says
@@ -299,7 +299,7 @@ class _Evidence:
         length = float(np.median([b["length"] for b in boxes]))
         if speed < self.motion.min_speed_mps or speed * float(np.ptp(t)) < max(self.config.min_travel_m, length):
             return False
-        agrees = own_moving & (own @ v >= np.cos(np.radians(45.0)) * np.hypot(own[:, 0], own[:, 1]) * speed)
+        agrees = own_moving & _agrees(own, v)
         if len(t) == 2:  # two boxes are two objects as often as one moving: both must move by their own points
             return bool(agrees.all())
         if self.frame_points is not None:
@@ -323,10 +323,22 @@ class _Evidence:
         return not votes or 2 * sum(votes) >= len(votes)
 
 
+def _moves(velocity: NDArray, motion: MotionConfig) -> NDArray:
+    """Whether each (..., 2) velocity is at least `motion.min_speed_mps` (and not zero)."""
+    v = np.asarray(velocity, dtype=np.float64)
+    return np.hypot(v[..., 0], v[..., 1]) >= max(motion.min_speed_mps, 1e-9)
+
+
+def _agrees(own: NDArray, v: NDArray) -> NDArray:
+    """Whether each (..., 2) box velocity runs within 45 degrees of the track's velocity v."""
+    own = np.asarray(own, dtype=np.float64)
+    return own @ v >= np.cos(np.radians(45.0)) * np.hypot(own[..., 0], own[..., 1]) * np.hypot(*v)
+
+
 def _own_motion_moving(boxes: list[dict], motion: MotionConfig) -> bool:
     """Whether most of a track's boxes move by their own points (per-object motion)."""
-    own = [float(np.hypot(b["vx"] or 0.0, b["vy"] or 0.0)) >= max(motion.min_speed_mps, 1e-9) for b in boxes]
-    return 2 * sum(own) > len(own)
+    own = _moves(np.array([[b["vx"] or 0.0, b["vy"] or 0.0] for b in boxes]), motion)
+    return 2 * int(own.sum()) > len(own)
 
 
 def _moving_boxes(k: Track, boxes: list[dict], cls: str, config: TrackConfig, motion: MotionConfig) -> None:
@@ -340,7 +352,7 @@ def _moving_boxes(k: Track, boxes: list[dict], cls: str, config: TrackConfig, mo
         if near.sum() >= 2 and np.ptp(t[near]) > 0:
             _, v = _line_fit(t[near], xy[near])
             track_v = v
-            if np.hypot(*own) >= max(motion.min_speed_mps, 1e-9) and own @ v >= np.cos(np.radians(45.0)) * np.hypot(*own) * np.hypot(*v):
+            if _moves(own, motion) and _agrees(own, v):
                 v = own
         else:
             v = track_v = own
@@ -413,16 +425,12 @@ def _one_static_box(frames_seen: list[int], boxes: list[dict], cls: str, frame_p
 
 
 def _points_in_box(points: NDArray, box: dict, margin: float) -> NDArray:
-    """Points (N, 3) inside a box grown by margin in BEV, above its bottom by _ABOVE_GROUND_M."""
-    if len(points) == 0:
-        return points
-    c, s = np.cos(box["yaw"]), np.sin(box["yaw"])
-    d = points[:, :2] - (box["x"], box["y"])
-    along, across = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+    """Points (N, 3) inside a box grown by margin (sides and top), from _ABOVE_GROUND_M above its bottom."""
     bottom = box["z"] - box["height"] / 2
-    keep = (np.abs(along) <= box["length"] / 2 + margin) & (np.abs(across) <= box["width"] / 2 + margin)
-    keep &= (points[:, 2] >= bottom + _ABOVE_GROUND_M) & (points[:, 2] <= bottom + box["height"] + margin)
-    return points[keep]
+    lo, hi = bottom + _ABOVE_GROUND_M, bottom + box["height"] + margin
+    inside = points_in_boxes(points, [box["x"], box["y"], (lo + hi) / 2],
+                             [box["length"] + 2 * margin, box["width"] + 2 * margin, hi - lo], [box["yaw"]])
+    return points[inside[0]]
 
 
 def _closest_ego(ego_poses: Sequence[NDArray], frames: list[int], xy: NDArray) -> NDArray:
