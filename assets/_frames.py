@@ -1,14 +1,21 @@
-"""Helpers shared by per-frame assets: which requested frames exist, and their keys."""
+"""Helpers shared by per-frame assets: which requested frames exist, their keys, and frames that fail alone."""
 
 from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
 
 import dagster as dg
 import pyarrow as pa
 
 from cm3d_pipeline.boxes import empty_boxes
-from cm3d_pipeline.errors import PartitionError
+from cm3d_pipeline.errors import Cm3dError, PartitionError, SensorLogError
+from cm3d_pipeline.failures import FrameFailure, split_failures
+from cm3d_pipeline.labeling.detectors.errors import CameraCalibrationError
 from cm3d_pipeline.scenes import frame_index
 from resources.label_store import split_partition_key
+
+# A per-frame input: partition key -> the upstream value, or its FrameFailure (typed Any for Dagster's check).
+FrameInputs = dict[str, Any]
 
 def frames_by_scene(context: dg.AssetExecutionContext, manifests: dict[str, dict]) -> dict[str, list[tuple[str, int]]]:
     """Requested partitions grouped by scene as (partition key, keyframe index), existing frames only.
@@ -47,13 +54,76 @@ def check_all_frames(asset: str, scene: str, manifest: dict, values: dict[str, o
         raise PartitionError(scene, f"{asset} is not materialized for frames {missing[:10]}{' ...' if len(missing) > 10 else ''}")
 
 
-def scene_boxes(asset: str, scene: str, manifest: dict, values: dict[str, pa.Table]) -> pa.Table:
-    """One scene's per-frame box tables (a fan-in dict of many scenes) concatenated in frame order.
+def scene_boxes(asset: str, scene: str, manifest: dict, values: FrameInputs) -> pa.Table:
+    """One scene's per-frame box tables (a fan-in dict of many scenes) concatenated in frame order;
+    frames that failed alone (FrameFailure) add no boxes (scene_failures lists them).
 
     Raises:
         PartitionError: a frame the scene has is missing (check_all_frames).
     """
     mine = {k: t for k, t in values.items() if split_partition_key(k)[0] == scene}
     check_all_frames(asset, scene, manifest, mine)
-    tables = [mine[k] for k in sorted(mine)]
+    tables = [mine[k] for k in sorted(mine) if not isinstance(mine[k], FrameFailure)]
     return pa.concat_tables(tables) if tables else empty_boxes()
+
+
+def scene_failures(scene: str, values: dict[str, Any]) -> dict[str, FrameFailure]:
+    """{frame key "007": failure} of one scene's frames in a fan-in dict (frames that failed alone)."""
+    return {str(split_partition_key(k)[1]): v for k, v in values.items()
+            if isinstance(v, FrameFailure) and split_partition_key(k)[0] == scene}
+
+
+# What a damaged keyframe raises: its log data at fault, not the run's settings.
+FRAME_DATA_ERRORS = (SensorLogError, CameraCalibrationError)
+
+
+class FrameValues:
+    """The values one per-frame stage run returns: each frame's value, or its FrameFailure.
+
+    A frame whose own data is damaged (FRAME_DATA_ERRORS) or whose upstream value is a failure
+    gets a FrameFailure (logged, and in the partition's metadata: stage, error, file, topic,
+    time) and the run goes on; `result` raises only when no requested frame landed.
+    """
+
+    def __init__(self, context: dg.AssetExecutionContext, stage: str) -> None:
+        self.context, self.stage = context, stage
+        self.values: dict[str, Any] = {}
+
+    def compute(self, key: str, fn: Callable[[], Any], *upstream: Any) -> Any | None:
+        """Store fn()'s value under `key` and return it; None when the frame failed (stored as such)."""
+        failure = next((u for u in upstream if isinstance(u, FrameFailure)), None)
+        if failure is None:
+            try:
+                value = fn()
+            except FRAME_DATA_ERRORS as exc:
+                self.fail(key, exc)
+                return None
+            self.values[key] = value
+            return value
+        self.fail(key, failure)
+        return None
+
+    def fail(self, key: str, cause: Cm3dError | FrameFailure) -> None:
+        """Record that frame `key` failed: here (an error) or upstream (a failure passed on)."""
+        failure = cause if isinstance(cause, FrameFailure) else FrameFailure.of(self.stage, cause)
+        self.values[key] = failure
+        where = "" if failure.stage == self.stage else f" (upstream: {failure.stage})"
+        self.context.log.error(f"{self.stage}: keyframe {key} failed alone{where}: {failure.error}")
+        self.context.add_asset_metadata({
+            "failed": True, "failed_stage": failure.stage, "error": failure.error, "file": failure.file,
+            "topic": failure.topic, "timestamp_ns": -1 if failure.timestamp_ns is None else failure.timestamp_ns,
+        }, partition_key=key)
+
+    def result(self) -> dict[str, Any]:
+        """The values, with a `failed_frames` entry in the output metadata.
+
+        Raises:
+            PartitionError: every requested frame failed (so a run of one damaged frame fails).
+        """
+        ok, failures = split_failures(self.values)
+        if failures and not ok:
+            key, failure = next(iter(failures.items()))
+            more = f" (and {len(failures) - 1} more frames)" if len(failures) > 1 else ""
+            raise PartitionError(key, f"{failure.line}{more}")
+        self.context.add_output_metadata({"failed_frames": dg.MetadataValue.json({k: f.line for k, f in failures.items()})})
+        return self.values

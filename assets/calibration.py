@@ -4,6 +4,7 @@ from typing import Literal
 
 import dagster as dg
 
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.labeling.calibration_fit import fit_on_frames
 from cm3d_pipeline.labelstore import LabelStore
 from resources.label_store import LabelStoreIOManager
@@ -33,7 +34,8 @@ def fusion_calibration(
         frames = store.frames("bev_boxes", scene)
         if not frames:
             raise dg.Failure(f"scene {scene}: bev_boxes is not materialized")
-        pairs += [(store.read("bev_boxes", scene, f), store.read("ground_truth_boxes", scene, f)) for f in frames]
+        read = [(store.read("bev_boxes", scene, f), store.read("ground_truth_boxes", scene, f)) for f in frames]
+        pairs += [(b, g) for b, g in read if not isinstance(b, FrameFailure)]  # frames that failed alone teach nothing
     calibration = fit_on_frames(pairs, tuple(config.held_out_scenes), method=config.method)
     context.add_output_metadata({"method": calibration.method, "parameter": calibration.parameter,
                                  "boxes": calibration.num_samples, "loss": calibration.loss, "frames": len(pairs),

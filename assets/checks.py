@@ -23,6 +23,7 @@ import numpy as np
 
 from assets.partitions import FRAMES, SCENES
 from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.labeling import checks
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labelstore import LabelStore
@@ -80,7 +81,7 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
         chosen = {k.name: specs[k.name] for k in context.selected_asset_check_keys}
         cache: dict = {}
         failed: dict[str, list[str]] = {name: [] for name in chosen}
-        checked = 0
+        checked = damaged = 0
         for key in context.partition_keys:
             scene, frame = split_partition_key(key)
             if store.find(asset, scene, frame) is None:
@@ -89,6 +90,9 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
             if any(r.needs_ego for r in chosen.values()):
                 extra["ego"] = _ego_xyz(store, sensor_logs, scene, frame_index(frame or ""), cache)
             value = store.read(asset, scene, frame)
+            if isinstance(value, FrameFailure):  # failed alone: its partition's metadata says why
+                damaged += 1
+                continue
             checked += 1
             for name, r in chosen.items():
                 problems = r.rule(value, extra)
@@ -100,7 +104,7 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
                 check_name=name, asset_key=asset, passed=not bad, severity=r.severity,
                 description="; ".join(bad[:3]) + (f"; and {len(bad) - 3} more frames" if len(bad) > 3 else "")
                 if bad else f"{checked} frames valid",
-                metadata={"frames_checked": checked, "frames_failed": len(bad)})
+                metadata={"frames_checked": checked, "frames_failed": len(bad), "frames_failed_alone": damaged})
 
     return check
 

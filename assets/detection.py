@@ -10,12 +10,12 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from assets._frames import frames_by_scene
+from assets._frames import FrameInputs, FrameValues, frames_by_scene
 from assets.partitions import frame_asset
 from assets.placement import GPU_OP_TAGS, GPU_POOL
 from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.atomic import atomic_write
-from cm3d_pipeline.errors import PartitionError
+from cm3d_pipeline.errors import Cm3dError, PartitionError
 from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
 from cm3d_pipeline.labeling.overlay import counts, markdown_image, overlay_camera, overlay_image, png_bytes, thumbnail
 from cm3d_pipeline.labeling.segmenters import segment_frame_detections
@@ -58,37 +58,46 @@ def camera_detections(
 ) -> dg.Output:
     """2D boxes of every camera of each keyframe (DETECTION_SCHEMA), stored-image pixels."""
     model = detector.get()
-    out: dict[str, pa.Table] = {}
+    out = FrameValues(context, "camera_detections")
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
-            tables = detect_keyframes(log, [i for _, i in frames], model, batch_size=detector.batch_size)
+            damaged: dict[int, Cm3dError] = {}
+            tables = detect_keyframes(log, [i for _, i in frames], model, batch_size=detector.batch_size, damaged=damaged)
             for key, index in frames:
-                out[key] = tables[index]
-                cam = overlay_camera(out[key])
+                if index in damaged:
+                    out.fail(key, damaged[index])
+                    continue
+                table = tables[index]
+                cam = overlay_camera(table)
                 image = camera_views(log, index, [cam], instances=False)[0].image if cam else None
-                meta = _frame_metadata(out[key], model.name, model.blind_classes, model.is_oracle)
-                meta.update(_overlay_metadata(label_store, "camera_detections", scene, index, image, out[key], cam,
+                meta = _frame_metadata(table, model.name, model.blind_classes, model.is_oracle)
+                meta.update(_overlay_metadata(label_store, "camera_detections", scene, index, image, table, cam,
                                               with_masks=False, title=f"{model.name} boxes"))
                 context.add_asset_metadata(meta, partition_key=key)
-    return versioned_output(context, out, stage_settings("camera_detections", {"detector": detector}))
+                out.values[key] = table
+    return versioned_output(context, out.result(), stage_settings("camera_detections", {"detector": detector}))
 
 
 @frame_asset("labeling_2d", code_version="2", pool=GPU_POOL, op_tags=GPU_OP_TAGS, camera_detections=dg.AssetIn())
 def camera_masks(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, segmenter: Segmenter, label_store: LabelStoreRoot,
-    scene_manifest: dict[str, dict], camera_detections: dict[str, pa.Table],
+    scene_manifest: dict[str, dict], camera_detections: FrameInputs,
 ) -> dg.Output:
     """One instance mask per 2D box as the segmenter gives it (MASK_SCHEMA, run-length encoded at
     the image size); the lifting stage erodes it (LiftConfig.erode_masks), the one erosion."""
     model = segmenter.get()
-    out: dict[str, pa.Table] = {}
+    out = FrameValues(context, "camera_masks")
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
                 if key not in camera_detections:
                     raise PartitionError(key, "camera_detections is not materialized for this frame; materialize it first")
-                table, images = segment_frame_detections(log, index, camera_detections[key], model)
-                out[key] = table
+                segmented = out.compute(key, lambda: segment_frame_detections(log, index, camera_detections[key], model),
+                                        camera_detections[key])
+                if segmented is None:
+                    continue
+                table, images = segmented
+                out.values[key] = table
                 cam = overlay_camera(table)
                 sources = sorted(set(table.column("source").to_pylist()))
                 meta = _frame_metadata(table, model.name, (), "oracle" in sources)
@@ -100,4 +109,4 @@ def camera_masks(
                 meta.update(_overlay_metadata(label_store, "camera_masks", scene, index, image,
                                               table, cam, with_masks=True, title=f"{model.name} masks"))
                 context.add_asset_metadata(meta, partition_key=key)
-    return versioned_output(context, out, stage_settings("camera_masks", {"segmenter": segmenter}))
+    return versioned_output(context, out.result(), stage_settings("camera_masks", {"segmenter": segmenter}))

@@ -5,8 +5,9 @@ from pathlib import Path
 
 import dagster as dg
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from assets._frames import scene_boxes
+from assets._frames import scene_boxes, scene_failures
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
 from cm3d_pipeline.ablation import collect_table, markdown_table
@@ -15,6 +16,7 @@ from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, pr_curve_png, samples_from_manifest
 from cm3d_pipeline.evaluation.runner import EvaluationReport
 from cm3d_pipeline.labeling.config import ablation_configs
+from cm3d_pipeline.scenes import frame_index
 
 PREDICTIONS = "fused_pseudo_labels"
 
@@ -30,6 +32,18 @@ def _report_metadata(report: EvaluationReport) -> dict[str, object]:
         "per_class_AP": dg.MetadataValue.md("\n".join(rows)),
         "pr_curves": dg.MetadataValue.md(f"![precision-recall at 2 m](data:image/png;base64,{png})"),
     }
+
+
+def _without_failed(scene: str, manifest: dict, gt: pa.Table, labels: dict) -> tuple[pa.Table, list, dict[str, str]]:
+    """A scene's ground truth and samples without the keyframes whose labels failed alone (they
+    have no labels to score), and those frames' errors."""
+    failed = scene_failures(scene, labels)
+    samples = samples_from_manifest(manifest)
+    if not failed:
+        return gt, samples, {}
+    gone = {frame_index(f) for f in failed}
+    keep = pc.invert(pc.is_in(gt.column("frame"), pa.array(sorted(gone), pa.int32())))
+    return gt.filter(keep), [s for s in samples if s.frame not in gone], {f: v.line for f, v in failed.items()}
 
 
 def _evaluate(pred: pa.Table, gt: pa.Table, samples: list) -> tuple[EvaluationReport, dict]:
@@ -61,8 +75,9 @@ def pseudo_label_eval(
             out[scene] = {"evaluated": False, "reason": "the log has no ground truth"}
             continue
         pred = scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels)
-        last_report, result = _evaluate(pred, scene_ground_truth[scene], samples_from_manifest(manifest))
-        out[scene] = {"evaluated": True, **result}
+        gt, samples, failed = _without_failed(scene, manifest, scene_ground_truth[scene], fused_pseudo_labels)
+        last_report, result = _evaluate(pred, gt, samples)
+        out[scene] = {"evaluated": True, **result, **({"frames_failed_alone": failed} if failed else {})}
     if len(out) == 1 and last_report is not None:
         context.add_output_metadata({**_report_metadata(last_report), "class_agnostic_mAP": float(result["class_agnostic"]["mAP"])})
     else:
@@ -88,8 +103,9 @@ def pseudo_label_eval_all(
         if not manifest["has_annotations"] or scene not in scene_ground_truth:
             continue
         preds.append(scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels))
-        gts.append(scene_ground_truth[scene])
-        samples += samples_from_manifest(manifest)
+        gt, scene_samples, _ = _without_failed(scene, manifest, scene_ground_truth[scene], fused_pseudo_labels)
+        gts.append(gt)
+        samples += scene_samples
     if not samples:
         context.add_output_metadata({"evaluated": False})
         return {"evaluated": False, "reason": "no scene with ground truth"}

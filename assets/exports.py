@@ -2,9 +2,10 @@
 
 import dagster as dg
 
-from assets._frames import scene_boxes
+from assets._frames import scene_boxes, scene_failures
 from assets.evaluation import PREDICTIONS
 from assets.partitions import SCENE_OF_FRAME, SCENES
+from assets.retries import io_asset
 from cm3d_pipeline import paths
 from cm3d_pipeline.exports.scene import export_scene
 from cm3d_pipeline.storage import StoragePath
@@ -20,7 +21,7 @@ class SceneExportConfig(dg.Config):
         return paths.export_dir(self.export_dir or None)
 
 
-@dg.asset(
+@io_asset(
     partitions_def=SCENES,
     ins={PREDICTIONS: dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "scene_manifest": dg.AssetIn(),
          "scene_ground_truth": dg.AssetIn()},
@@ -39,8 +40,10 @@ def scene_export(
     for scene, manifest in scene_manifest.items():
         boxes = scene_boxes(PREDICTIONS, scene, manifest, fused_pseudo_labels)
         written = export_scene(sensor_logs.path(scene), boxes, manifest, out_dir, gt=scene_ground_truth.get(scene))
-        out[scene] = written.to_dict()
+        failed = {f: v.line for f, v in scene_failures(scene, fused_pseudo_labels).items()}
+        out[scene] = {**written.to_dict(), **({"frames_failed_alone": failed} if failed else {})}
     metadata: dict[str, object] = {"scenes": len(out), "boxes": sum(v["boxes"] for v in out.values()),
+                                   "frames_failed_alone": sum(len(v.get("frames_failed_alone", {})) for v in out.values()),
                                    "export_dir": dg.MetadataValue.path(str(out_dir))}
     if len(out) == 1:
         files = next(iter(out.values()))

@@ -13,10 +13,11 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from assets._frames import frames_by_scene
+from assets._frames import FrameInputs, FrameValues, frames_by_scene
 from assets.partitions import SCENE_FRAMES, frame_asset, frame_partition_key
 from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.boxes import empty_boxes
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
 from cm3d_pipeline.labeling.config import LabelingConfigError
@@ -40,27 +41,28 @@ def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, 
                  scene_manifest: dict[str, dict]) -> dg.Output:
     """Accumulated sweeps per keyframe: (N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s."""
     cfg = labeling.config().sweeps
-    out: dict[str, np.ndarray] = {}
+    out = FrameValues(context, "lidar_sweeps")
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
-                sweeps = log.sweeps(index, cfg.effective_num_sweeps, cfg.direction)
-                out[key] = accumulate_sweeps(sweeps, log.T_ego_from_lidar, ego_radius_m=cfg.ego_radius_m)
-    sizes = [len(v) for v in out.values()]
-    context.add_output_metadata({"frames": len(out), "points_mean": float(np.mean(sizes)) if sizes else 0.0,
+                out.compute(key, lambda: accumulate_sweeps(log.sweeps(index, cfg.effective_num_sweeps, cfg.direction),
+                                                           log.T_ego_from_lidar, ego_radius_m=cfg.ego_radius_m))
+    values = out.result()
+    sizes = [len(v) for v in values.values() if isinstance(v, np.ndarray)]
+    context.add_output_metadata({"frames": len(values), "points_mean": float(np.mean(sizes)) if sizes else 0.0,
                                  "sweeps": cfg.effective_num_sweeps, "direction": cfg.direction, "frame": "keyframe LiDAR"})
-    return versioned_output(context, out, stage_settings("lidar_sweeps", {"labeling": labeling}))
+    return versioned_output(context, values, stage_settings("lidar_sweeps", {"labeling": labeling}))
 
 
 @frame_asset(GROUP, code_version="5", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
 def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
-                  scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray],
-                  camera_masks: dict[str, pa.Table]) -> dg.Output:
+                  scene_manifest: dict[str, dict], lidar_sweeps: FrameInputs,
+                  camera_masks: FrameInputs) -> dg.Output:
     """Masks lifted to cuboids per keyframe (BOX_SCHEMA, global frame), lane index built once per scene;
     local ground, per-object motion (vx, vy) and fitted headings as the labeling settings say."""
     cfg = labeling.config()
     priors = load_shape_priors(cfg.lift.shape_priors)
-    out: dict[str, pa.Table] = {}
+    frame_values = FrameValues(context, "frame_cuboids")
     reasons: Counter = Counter()
     sources: Counter = Counter()
     for scene, frames in frames_by_scene(context, scene_manifest).items():
@@ -69,11 +71,15 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
             for key, index in frames:
                 masks = camera_masks.get(key, MASK_SCHEMA.empty_table())
                 points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
-                result = lift_frame(masks, points, FrameGeometry.from_log(log, index), lanes, priors, cfg.lift,
-                                    ground=cfg.ground, motion=cfg.motion)
-                out[key] = result.boxes
+                result = frame_values.compute(key, lambda: lift_frame(masks, points, FrameGeometry.from_log(log, index), lanes, priors,
+                                                                      cfg.lift, ground=cfg.ground, motion=cfg.motion), masks, points)
+                if result is None:
+                    continue
+                frame_values.values[key] = result.boxes
                 reasons.update(result.reasons)
                 sources.update(result.heading_sources)
+    values = frame_values.result()
+    out = {k: v for k, v in values.items() if isinstance(v, pa.Table)}
     context.add_output_metadata({
         "frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
         "empty_frames": sum(t.num_rows == 0 for t in out.values()),
@@ -82,22 +88,25 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
         "shape_priors": priors.name,
         "config": dg.MetadataValue.json({k: v for k, v in cfg.to_dict().items() if k in ("lift", "ground", "motion")}),
     })
-    return versioned_output(context, out, stage_settings("frame_cuboids", {"labeling": labeling}))
+    return versioned_output(context, values, stage_settings("frame_cuboids", {"labeling": labeling}))
 
 
 @frame_asset(GROUP, code_version="3", with_manifest=False)
-def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, frame_cuboids: dict[str, pa.Table]) -> dg.Output:
+def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, frame_cuboids: FrameInputs) -> dg.Output:
     """Frame cuboids after per-class circle NMS across cameras (pass-through when switched off)."""
     cfg = labeling.config().nms
-    out = {k: nms_3d(t, cfg.thresholds_m2) if cfg.enabled else t for k, t in frame_cuboids.items()}
-    before, after = sum(t.num_rows for t in frame_cuboids.values()), sum(t.num_rows for t in out.values())
+    values = FrameValues(context, "nms_cuboids")
+    for key, table in frame_cuboids.items():
+        values.compute(key, lambda: nms_3d(table, cfg.thresholds_m2) if cfg.enabled else table, table)
+    out = values.result()
+    before, after = (sum(t.num_rows for t in tables.values() if isinstance(t, pa.Table)) for tables in (frame_cuboids, out))
     context.add_output_metadata({"frames": len(out), "boxes_in": before, "boxes_out": after, "enabled": cfg.enabled})
     return versioned_output(context, out, stage_settings("nms_cuboids", {"labeling": labeling}))
 
 
 @frame_asset(GROUP, code_version="1", lidar_sweeps=dg.AssetIn())
 def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore, segmenter: Segmenter,
-              scene_manifest: dict[str, dict], lidar_sweeps: dict[str, np.ndarray]) -> dg.Output:
+              scene_manifest: dict[str, dict], lidar_sweeps: FrameInputs) -> dg.Output:
     """Class-agnostic LiDAR-only boxes per keyframe (BOX_SCHEMA, global frame, class "object").
 
     `bev.backend: sam` (SAM3D) prompts the run's `segmenter` resource, which must then be the
@@ -110,18 +119,20 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
             raise LabelingConfigError("bev.backend", cfg.backend, f"needs the segmenter resource's backend 'sam', not "
                                       f"{segmenter.backend!r} (set segmenter backend/weights, or bev.backend 'components')")
         model = segmenter.get()
-    out: dict[str, pa.Table] = {}
+    values = FrameValues(context, "bev_boxes")
     reasons: Counter = Counter()
     backend = ""
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
-                geo = FrameGeometry.from_log(log, index)
-                result = make_bev_boxes(lidar_sweeps.get(key, np.zeros((0, 5), np.float32)), geo.T_global_from_lidar, cfg,
-                                        segmenter=model, scene=scene, frame=index, timestamp_ns=geo.timestamp_ns)
-                out[key], backend = result.boxes, result.backend
+                points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
+                result = values.compute(key, lambda: _bev_frame(log, index, points, cfg, model), points)
+                if result is None:
+                    continue
+                values.values[key], backend = result.boxes, result.backend
                 reasons.update([result.reason] if result.reason else [])
-    context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
+    out = values.result()
+    context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values() if isinstance(t, pa.Table)),
                                  "backend": backend or cfg.backend, "reasons": dg.MetadataValue.json(dict(reasons))})
     return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling, "segmenter": segmenter}))
 
@@ -129,8 +140,8 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
 @frame_asset(GROUP, code_version="5", deps=["fusion_calibration"],
              nms_cuboids=dg.AssetIn(partition_mapping=SCENE_FRAMES), bev_boxes=dg.AssetIn(partition_mapping=SCENE_FRAMES))
 def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSettings, label_store: LabelStoreRoot,
-                        sensor_logs: SensorLogStore, scene_manifest: dict[str, dict], nms_cuboids: dict[str, pa.Table],
-                        bev_boxes: dict[str, pa.Table]) -> dg.Output:
+                        sensor_logs: SensorLogStore, scene_manifest: dict[str, dict], nms_cuboids: FrameInputs,
+                        bev_boxes: FrameInputs) -> dg.Output:
     """The final pseudo-labels: NMS cuboids late-fused with the LiDAR-only boxes (BOX_SCHEMA, global),
     then refined over the whole scene (tracks, one box per static object, persistence).
 
@@ -147,7 +158,7 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSet
     artifact = label_store.store.find("fusion_calibration") if cfg.use_calibration else None
     calibration = load_calibration(artifact) if artifact is not None else ScoreCalibration()
     priors = load_shape_priors(config.lift.shape_priors)
-    out: dict[str, pa.Table] = {}
+    out = FrameValues(context, "fused_pseudo_labels")
     stats: Counter = Counter()
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         manifest = scene_manifest[scene]
@@ -155,8 +166,13 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSet
         lidar_only = _lidar_only_frames(manifest) if cfg.label_lidar_only_frames else set()
         # the scene step needs every keyframe fused; without it only the requested ones are
         wanted = set(range(len(keys))) if config.tracks.enabled else {index for _, index in frames}
-        fused = []
+        fused, failed = [], {}
         for index, key in enumerate(keys):
+            upstream = next((v for v in (nms_cuboids.get(key), bev_boxes.get(key)) if isinstance(v, FrameFailure)), None)
+            if upstream is not None:  # failed alone upstream: no labels, no points in the scene step
+                failed[index] = upstream
+                fused.append(empty_boxes())
+                continue
             if index not in wanted:
                 fused.append(empty_boxes())
                 continue
@@ -171,16 +187,29 @@ def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSet
             stats.update(result.stats)
         if config.tracks.enabled:
             with sensor_logs.open(scene) as log:
-                refined = refine_log_scene(log, fused, config, priors, LaneIndex.build(log.lanes, config.lift.lane_step_m))
+                refined = refine_log_scene(log, fused, config, priors, LaneIndex.build(log.lanes, config.lift.lane_step_m),
+                                           damaged=set(failed))
             fused = refined.boxes
             stats.update({f"tracks.{k}": v for k, v in refined.stats.items()})
         for key, index in frames:
-            out[key] = fused[index]
-    context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
+            if index in failed:
+                out.fail(key, failed[index])
+            else:
+                out.values[key] = fused[index]
+    values = out.result()
+    tables = [t for t in values.values() if isinstance(t, pa.Table)]
+    context.add_output_metadata({"frames": len(values), "boxes": sum(t.num_rows for t in tables),
                                  "fusion": dg.MetadataValue.json(dict(stats)), "enabled": cfg.enabled,
                                  "tracks": config.tracks.enabled,
                                  "calibration": dg.MetadataValue.json(calibration.to_dict())})
-    return versioned_output(context, out, stage_settings("fused_pseudo_labels", {"labeling": labeling}))
+    return versioned_output(context, values, stage_settings("fused_pseudo_labels", {"labeling": labeling}))
+
+
+def _bev_frame(log: object, index: int, points: np.ndarray, cfg: object, model: object) -> object:
+    """bev_boxes' result for one keyframe (its geometry read from the log)."""
+    geo = FrameGeometry.from_log(log, index)
+    return make_bev_boxes(points, geo.T_global_from_lidar, cfg, segmenter=model, scene=log.scene, frame=index,
+                          timestamp_ns=geo.timestamp_ns)
 
 
 def _lidar_only_frames(manifest: dict) -> set[int]:

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from cm3d_pipeline import paths
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.quiet import prepare_instance_home
 
 logger = logging.getLogger(__name__)
@@ -77,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     for result in results:
         manifest = store.read("scene_manifest", result.scene)
         gt = store.read("scene_ground_truth", result.scene)
-        labels = sum(t.num_rows for _, t in store.iter_frames("fused_pseudo_labels", result.scene))
+        labels = sum(t.num_rows for _, t in store.iter_frames("fused_pseudo_labels", result.scene) if not isinstance(t, FrameFailure))
         metrics = store.read("pseudo_label_eval", result.scene)
         export = store.read("scene_export", result.scene)
         print(f"scene {result.scene}: {manifest['num_keyframes']} keyframes, {manifest['num_sweeps']} sweeps, "

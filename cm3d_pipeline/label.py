@@ -4,7 +4,8 @@ Registers the logs as scene/frame partitions, materializes every per-frame stage
 rollups (one frames run per scene, as the sensors would launch them), then prints per scene
 the label counts and, where the log has ground truth, the pseudo-labels' mAP/NDS. A scene whose
 log cannot be read or whose run fails is reported (FAILED, with the stage's error) and the others
-go on; the exit code is then 1.
+go on; so is a keyframe that failed alone (damaged image or sweep: the file, topic and time), whose
+scene's other keyframes are labeled. The exit code is then 1.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from collections import Counter
 from cm3d_pipeline import paths
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.storage import as_path, exists_dir, is_remote
 
 
@@ -25,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs", required=True, help="folder or URL prefix (s3://bucket/logs) of <scene>.mcap logs")
     parser.add_argument("--labels", default=None, help="label store: a folder or URL prefix (default: $CM3D_HOME/labels)")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log in --logs)")
-    parser.add_argument("--detector", choices=("coco-ssd", "grounding-dino", "owlv2", "oracle"), default="coco-ssd",
+    parser.add_argument("--detector", choices=("coco-ssd", "yolov4-tiny", "grounding-dino", "owlv2", "oracle"), default="coco-ssd",
                         help="2D detector (default coco-ssd, offline; oracle = projected ground truth, synthetic data only)")
     parser.add_argument("--detector-weights", default="", help="model directory of grounding-dino / owlv2")
     parser.add_argument("--segmenter", choices=("grabcut", "sam", "box"), default="grabcut", help="segmenter (default grabcut)")
@@ -75,12 +77,18 @@ def run(args: argparse.Namespace) -> int:
     done = [r for r in results if r.error is None]
     print(f"labeled {sum(r.num_frames for r in done)} keyframes of {len(done)} scenes in "
           f"{time.perf_counter() - start:.1f} s (detector {args.detector}, segmenter {args.segmenter}) -> {label_dir}")
+    damaged_frames = 0
     for result in results:
         if result.error is not None:
             print(f"scene {result.scene}: FAILED: {result.error}")
             continue
-        counts = Counter(c for _, t in store.iter_frames("fused_pseudo_labels", result.scene) for c in t.column("class").to_pylist())
-        line = (f"scene {result.scene}: {result.num_frames} keyframes, {sum(counts.values())} pseudo-labels "
+        frames = dict(store.iter_frames("fused_pseudo_labels", result.scene))
+        damaged = {k: v for k, v in frames.items() if isinstance(v, FrameFailure)}
+        damaged_frames += len(damaged)
+        for key, failure in damaged.items():
+            print(f"scene {result.scene}, keyframe {key}: FAILED alone: {failure.line}")
+        counts = Counter(c for t in frames.values() if not isinstance(t, FrameFailure) for c in t.column("class").to_pylist())
+        line = (f"scene {result.scene}: {result.num_frames - len(damaged)} keyframes, {sum(counts.values())} pseudo-labels "
                 f"({', '.join(f'{c} {n}' for c, n in counts.most_common())})")
         metrics = store.read("pseudo_label_eval", result.scene)
         agnostic_only = bool(counts) and set(counts) == {AGNOSTIC_CLASS}
@@ -96,5 +104,8 @@ def run(args: argparse.Namespace) -> int:
     failed = [r.scene for r in results if r.error is not None]
     if failed:
         print(f"{len(failed)} of {len(results)} scenes failed ({', '.join(failed)}); the others are labeled", file=sys.stderr)
+        return 1
+    if damaged_frames:
+        print(f"{damaged_frames} keyframes failed alone (damaged log data, named above); the others are labeled", file=sys.stderr)
         return 1
     return 0

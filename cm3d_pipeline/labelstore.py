@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.paths import SCENE_NAME_RULE, valid_scene_name
 from cm3d_pipeline.storage import StoragePath, as_path, existing_with_suffixes, is_remote, list_dir, open_for_reading
 
@@ -98,8 +99,13 @@ class LabelStore:
         return found[0] if found else None
 
     def write(self, asset: str, value: Any, scene: str | None = None, frame: str | None = None) -> StoragePath:
-        """Store one value atomically, replacing any earlier one (of any type) at that place."""
+        """Store one value atomically, replacing any earlier one (of any type) at that place.
+
+        A `FrameFailure` is stored as its JSON record; `read` gives it back as a FrameFailure.
+        """
         stem = self._stem(asset, scene, frame)
+        if isinstance(value, FrameFailure):
+            value = value.to_stored()
         if isinstance(value, pa.Table):
             path, writer = stem.with_suffix(".parquet"), lambda tmp: pq.write_table(value, tmp)
         elif isinstance(value, (dict, list)):
@@ -130,7 +136,8 @@ class LabelStore:
                 return read_parquet(path)
             with open_for_reading(path) as f:
                 if path.suffix == ".json":
-                    return json.loads(f.read())
+                    value = json.loads(f.read())
+                    return FrameFailure.from_stored(value) or value
                 if path.suffix == ".npy":
                     return np.load(f, allow_pickle=False)
                 return f.read()

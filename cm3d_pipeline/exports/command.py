@@ -79,9 +79,16 @@ def _export_scene(store: LabelStore, scene: str, args: argparse.Namespace) -> li
     from cm3d_pipeline.exports.errors import ExportError
     from cm3d_pipeline.exports.foxglove import export_foxglove
     from cm3d_pipeline.exports.nuscenes import export_nuscenes
+    from cm3d_pipeline.boxes import empty_boxes
+    from cm3d_pipeline.failures import FrameFailure
 
     manifest = store.read("scene_manifest", scene)
     frames = dict(store.iter_frames(args.asset, scene))
+    failed = {k: v for k, v in frames.items() if isinstance(v, FrameFailure)}
+    if failed:
+        logger.warning("scene %s: %d keyframes failed alone when labeled and have no boxes in the export (%s)", scene,
+                       len(failed), "; ".join(f"{k}: {v.line}" for k, v in list(failed.items())[:3]))
+        frames = {k: empty_boxes() if k in failed else v for k, v in frames.items()}
     wrong = sorted(k for k, v in frames.items() if not isinstance(v, pa.Table))
     if wrong:
         raise ExportError(f"scene {scene}", f"asset {args.asset} holds no box tables (frames {wrong[:5]})")

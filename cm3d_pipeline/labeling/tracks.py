@@ -37,6 +37,7 @@ from scipy.optimize import linear_sum_assignment
 
 from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes, points_in_boxes
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
+from cm3d_pipeline.errors import SensorLogError
 from cm3d_pipeline.geometry import transform_points, wrap_angle
 from cm3d_pipeline.labeling.config import LANE_HEADING_CLASSES, LabelingConfig, LiftConfig, MotionConfig, TrackConfig
 from cm3d_pipeline.labeling.lanes import LaneIndex
@@ -485,20 +486,35 @@ def _fill_gaps(k: Track, boxes: list[dict], times_s: Sequence[float], timestamps
 
 
 def refine_log_scene(log: "SceneLog", frames: Sequence[pa.Table], config: LabelingConfig, priors: ShapePriors,
-                     lanes: LaneIndex | None) -> SceneLabels:
+                     lanes: LaneIndex | None, damaged: frozenset[int] | set[int] = frozenset()) -> SceneLabels:
     """`refine_scene` over a whole log: its keyframes' times, ego poses and LiDAR points read from it.
 
-    `frames` holds every keyframe's fused labels in keyframe order (empty tables where none).
+    `frames` holds every keyframe's fused labels in keyframe order (empty tables where none);
+    `damaged` keyframes (failed alone upstream) lend no points.
     """
     refs = log.info.keyframes
     if len(frames) != len(refs):
         raise ValueError(f"scene {log.scene}: {len(frames)} label tables for {len(refs)} keyframes")
 
     def points(index: int) -> NDArray:
+        if index in damaged:
+            return np.zeros((0, 3))
         sweep = log.sweeps(index, 1)[0]
         return transform_points(sweep.T_global_from_ego @ log.T_ego_from_lidar, sweep.points[:, :3])
 
-    poses = [log.keyframe_poses(i)[0] for i in range(len(refs))]
+    poses = [_pose_or_none(log, i, i in damaged) for i in range(len(refs))]
+    known = [i for i, p in enumerate(poses) if p is not None]
+    poses = [p if p is not None else poses[min(known, key=lambda k: abs(k - i))] for i, p in enumerate(poses)] if known else poses
     return refine_scene(frames, [r.lidar_timestamp_ns for r in refs], poses, points, lanes, priors, config.tracks,
                         config.motion, config.lift, scene=log.scene,
                         point_motion=config.motion.enabled and config.sweeps.effective_num_sweeps > 1)
+
+
+def _pose_or_none(log: "SceneLog", index: int, damaged: bool) -> NDArray | None:
+    """A keyframe's ego pose; None for a damaged keyframe whose pose cannot be read (the nearest one stands in)."""
+    try:
+        return log.keyframe_poses(index)[0]
+    except SensorLogError:
+        if not damaged:
+            raise
+        return None

@@ -8,6 +8,7 @@ overlap that keyframe's time window.
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Literal
@@ -34,6 +35,8 @@ from cm3d_pipeline.sensors.records import (
     LidarSweep,
     SceneInfo,
 )
+
+logger = logging.getLogger(__name__)
 
 SweepDirection = Literal["past", "future"]
 
@@ -311,6 +314,9 @@ class SceneLog:
     def sweeps(self, index: int, num_sweeps: int, direction: SweepDirection = "past") -> list[LidarSweep]:
         """The keyframe's sweep plus up to num_sweeps - 1 neighbours (past or future), nearest first.
 
+        A neighbour sweep that is missing or damaged is left out with a warning (it costs only
+        itself); a damaged keyframe sweep raises SensorLogError.
+
         Each sweep stays in the LiDAR frame with the ego pose at its own timestamp, so callers
         can move it into the keyframe's frame exactly (METHOD.md, LiDAR accumulation).
         """
@@ -336,10 +342,15 @@ class SceneLog:
                 poses[t] = _transform(msg)
         out = []
         for t in chosen:
-            if t not in msgs:
-                raise SensorLogError(self.path, "sweep listed in the metadata is missing", topic=topics.LIDAR, timestamp_ns=t)
-            points, ring = self._decode_points(msgs[t], t)
-            out.append(LidarSweep(t, points, T_global_from_ego=self._pose(poses, t), ring=ring))
+            try:
+                if t not in msgs:
+                    raise SensorLogError(self.path, "sweep listed in the metadata is missing", topic=topics.LIDAR, timestamp_ns=t)
+                points, ring = self._decode_points(msgs[t], t)
+                out.append(LidarSweep(t, points, T_global_from_ego=self._pose(poses, t), ring=ring))
+            except SensorLogError as exc:  # a damaged neighbour costs only itself; the keyframe's own sweep is required
+                if t == t0:
+                    raise
+                logger.warning("keyframe %d: leaving out a damaged sweep: %s", index, exc)
         return out
 
     def decode_image(self, image: CameraImage) -> NDArray:

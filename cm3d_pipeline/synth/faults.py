@@ -78,15 +78,20 @@ def drop_topic(src: Path, dst: Path, topic: str = topics.LIDAR) -> Path:
     return rewrite_log(src, dst, drop=lambda t: t == topic)
 
 
-def nan_points(src: Path, dst: Path, *, sweep: int = 0, num_points: int = 3) -> Path:
-    """A copy whose `sweep`-th LiDAR sweep has `num_points` x coordinates set to NaN."""
+def nan_points(src: Path, dst: Path, *, sweep: int | None = None, keyframe: int = 0, num_points: int = 3) -> Path:
+    """A copy whose `sweep`-th LiDAR sweep (default: keyframe `keyframe`'s own sweep) has
+    `num_points` x coordinates set to NaN."""
+    from cm3d_pipeline.sensors.reader import SceneLog
+
     count = {"n": -1}
+    with SceneLog(src) as log:
+        keyframe_time = log.info.keyframes[keyframe].lidar_timestamp_ns
 
     def edit(topic: str, t: int, raw: bytes, msg: object) -> bytes:
         if topic != topics.LIDAR:
             return raw
         count["n"] += 1
-        if count["n"] != sweep:
+        if count["n"] != sweep if sweep is not None else t != keyframe_time:
             return raw
         data = bytes(msg.data)  # the point buffer sits verbatim inside the serialized message
         start = raw.find(data)

@@ -21,6 +21,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from cm3d_pipeline.evaluation.results_json import SampleRecord
+from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.geometry import invert_transform, make_transform
 from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
 from cm3d_pipeline.labelstore import LabelStore
@@ -79,11 +80,12 @@ class TargetStats:
     dropped_few_points: int = 0
     frames_without_boxes: int = 0
     sources: Counter = field(default_factory=Counter)
+    frames_failed_alone: dict[str, str] = field(default_factory=dict)  # frame -> why it has no labels
 
     def to_dict(self) -> dict[str, Any]:
         return {"frames": self.frames, "boxes_used": self.boxes_used, "dropped_by_class": dict(self.dropped_by_class),
                 "dropped_few_points": self.dropped_few_points, "frames_without_boxes": self.frames_without_boxes,
-                "sources": dict(self.sources)}
+                "sources": dict(self.sources), "frames_failed_alone": dict(self.frames_failed_alone)}
 
     @property
     def ground_truth_only(self) -> bool:
@@ -273,7 +275,11 @@ def load_targets(
         where = f"target asset {asset!r}, frame {ref}"
         if store.find(asset, ref.scene, ref.key) is None:
             raise TrainingDataError(f"{where}: no stored boxes")
-        table = check_box_table(store.read(asset, ref.scene, ref.key), where)
+        value = store.read(asset, ref.scene, ref.key)
+        if isinstance(value, FrameFailure):  # failed alone when labeled: left out of training
+            stats.frames_failed_alone[str(ref)] = value.line
+            continue
+        table = check_box_table(value, where)
         names = table.column("class").to_pylist()
         known = np.array([n in index for n in names], dtype=bool)
         stats.dropped_by_class.update(n for n, k in zip(names, known) if not k)

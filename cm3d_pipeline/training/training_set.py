@@ -82,6 +82,10 @@ def build_training_set(log_dir: str | Path, label_root: str | Path, asset: str, 
             raise TrainingDataError(f"target asset {asset!r}: {len(missing)} of the {len(chosen)} frames have no stored boxes "
                                     f"({listed}); materialize them first")
     targets, stats = load_targets(store, asset, chosen, reader, config.classes, config.data.min_box_points)
+    if stats.frames_failed_alone:
+        logger.warning("target asset %s: %d frames failed alone when labeled and are left out: %s", asset,
+                       len(stats.frames_failed_alone), "; ".join(f"{k}: {v}" for k, v in list(stats.frames_failed_alone.items())[:3]))
+        chosen = [r for r in chosen if r in targets]
     if stats.boxes_used == 0:
         dropped = f"; boxes dropped by class: {dict(stats.dropped_by_class)}" if stats.dropped_by_class else ""
         raise TrainingDataError(f"target asset {asset!r}: none of the {len(chosen)} frames has a box of the detector's "

@@ -44,8 +44,14 @@ RESULTS = REPO / "bench" / "results" / "fault_soak.json"
 EXPECTED = {  # what the pipeline must do with a log of each fault kind
     "truncated": "waiting", "zero_byte": "waiting", "growing": "labeled",
     "bit_flip": "rejected", "dropped_topic": "rejected", "bad_name": "badly named",
-    "nan_points": "run failed", "corrupt_jpeg": "run failed",
+    "nan_points": "frame failed alone", "corrupt_jpeg": "frame failed alone",  # the scene's other keyframes land
 }
+FRAME_FAULTS = ("nan_points", "corrupt_jpeg")  # a keyframe's own data: with one keyframe only, the run fails
+
+
+def expected_outcome(kind: str, keyframes: int) -> str:
+    """What a log of fault `kind` must get in a soak of `keyframes` keyframes per scene."""
+    return "run failed" if kind in FRAME_FAULTS and keyframes == 1 else EXPECTED[kind]
 
 
 @dataclass
@@ -54,6 +60,7 @@ class Soak:
 
     root: Path
     kinds: dict[str, str | None]  # log file name -> fault kind, None for a good log
+    keyframes: int = 1  # per scene
     instance: Any = None
     log_cursor: str | None = None
     frames_cursor: str | None = None
@@ -261,6 +268,14 @@ def scene_digest(labels: Path, scene: str) -> tuple[str, list[str]]:
     return h.hexdigest()[:16], problems
 
 
+def _failed_frames(labels: Path, scene: str) -> dict[str, str]:
+    """Keyframes of a scene whose pseudo-labels are failure records (damaged log data)."""
+    from cm3d_pipeline.failures import FrameFailure
+    from cm3d_pipeline.labelstore import LabelStore
+
+    return {k: v.line for k, v in LabelStore(labels).iter_frames("fused_pseudo_labels", scene) if isinstance(v, FrameFailure)}
+
+
 def fault_outcomes(soak: Soak) -> dict[str, dict]:
     """Per damaged log: its kind, what happened to it, how often it was reported."""
     out = {}
@@ -269,14 +284,18 @@ def fault_outcomes(soak: Soak) -> dict[str, dict]:
             continue
         scene = name[: -len(".mcap")]
         reports = [status for key, status in soak.reports if key in (scene, name)]
-        if scene in soak.labeled:
+        failed_alone = _failed_frames(soak.labels, scene) if scene in soak.labeled else {}
+        why = soak.failures.get(scene) or "; ".join(failed_alone.values())
+        if failed_alone:
+            outcome = "frame failed alone"  # its failure record is the report
+        elif scene in soak.labeled:
             outcome = "labeled"
         elif scene in soak.failures:
             outcome = "run failed"
         else:
             outcome = reports[-1] if reports else "ignored"
-        out[name] = {"kind": kind, "outcome": outcome, "expected": EXPECTED[kind], "reports": len(reports) + (scene in soak.failures),
-                     "why": soak.failures.get(scene, "")[:400]}
+        out[name] = {"kind": kind, "outcome": outcome, "expected": expected_outcome(kind, soak.keyframes),
+                     "reports": len(reports) + (scene in soak.failures) + bool(failed_alone), "why": why[:400]}
     return out
 
 
@@ -289,7 +308,7 @@ def run_soak(root: Path, *, scenes: int = 200, fault_rate: float = 0.05, seed: i
     kinds = write_logs(root, scenes=scenes, fault_rate=fault_rate, seed=seed, keyframes=keyframes, distinct=min(distinct, scenes))
     good = sorted(n[: -len(".mcap")] for n, k in kinds.items() if k is None)
     log(f"wrote {len(kinds)} logs ({len(kinds) - len(good)} damaged) in {time.perf_counter() - t0:.1f} s")
-    soak = Soak(root, kinds, instance=open_instance(root))
+    soak = Soak(root, kinds, keyframes=keyframes, instance=open_instance(root))
     t1 = time.perf_counter()
     runs = sensor_pass(soak)
     log(f"first pass: {runs} runs, {len(soak.labeled)} scenes labeled, {len(soak.failures)} runs failed, "
@@ -316,7 +335,7 @@ def run_soak(root: Path, *, scenes: int = 200, fault_rate: float = 0.05, seed: i
     report = {
         "scenes": scenes, "good_scenes": len(good), "fault_rate": fault_rate, "keyframes_per_scene": keyframes,
         "distinct_scenes": min(distinct, scenes), "faults": dict(Counter(k for k in kinds.values() if k)),
-        "scenes_labeled": len(soak.labeled), "scenes_expected_labeled": len(good) + sum(k == "growing" for k in kinds.values()),
+        "scenes_labeled": len(soak.labeled), "scenes_expected_labeled": len(good) + sum(k == "growing" or (k in FRAME_FAULTS and keyframes > 1) for k in kinds.values()),
         "faults_reported": sum(o["reports"] > 0 for o in outcomes.values()),
         "faults_reported_once": sum(o["reports"] == 1 for o in outcomes.values()),
         "fault_outcomes_as_expected": sum(o["outcome"] == o["expected"] for o in outcomes.values()),

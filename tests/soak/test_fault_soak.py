@@ -10,14 +10,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.soak.fault_soak import EXPECTED, run_soak
+from tests.soak.fault_soak import EXPECTED, expected_outcome, run_soak
 
 
 def test_damaged_logs_are_reported_once_and_good_ones_survive_kills_and_races(tmp_path: Path) -> None:
     report = run_soak(tmp_path / "soak", scenes=12, keyframes=1, distinct=3, log=lambda line: None)
     assert report["faults"] == {kind: 1 for kind in EXPECTED}
     outcomes = {o["kind"]: (o["outcome"], o["reports"]) for o in report["outcomes"].values()}
-    assert outcomes == {kind: (expected, 1) for kind, expected in EXPECTED.items()}, report["outcomes"]
+    # one keyframe per scene: a damaged keyframe is the whole scene, so its run fails
+    # (tests/pipeline/test_frame_failures.py has a keyframe failing alone among three)
+    assert outcomes == {kind: (expected_outcome(kind, 1), 1) for kind in EXPECTED}, report["outcomes"]
     why = {o["kind"]: o["why"] for o in report["outcomes"].values()}
     assert "NaN" in why["nan_points"] and "cannot be decoded" in why["corrupt_jpeg"]
     assert report["scenes_labeled"] == report["scenes_expected_labeled"] == 5

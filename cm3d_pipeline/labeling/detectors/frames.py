@@ -7,6 +7,7 @@ from collections.abc import Iterator, Sequence
 
 import pyarrow as pa
 
+from cm3d_pipeline.errors import Cm3dError, SensorLogError
 from cm3d_pipeline.labeling.detectors.base import CameraView, DetectorBackend, detections_table
 from cm3d_pipeline.labeling.detectors.errors import CameraCalibrationError
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -57,11 +58,22 @@ def keyframe_views(log: SceneLog, frame: Keyframe, cameras: Sequence[str] | None
 
 
 def iter_view_batches(log: SceneLog, indices: Sequence[int], batch_size: int, *, decode: bool = True,
-                      instances: bool = True) -> Iterator[list[CameraView]]:
-    """Views of the given keyframes, all cameras, in batches of at most `batch_size` images."""
+                      instances: bool = True, damaged: dict[int, Cm3dError] | None = None) -> Iterator[list[CameraView]]:
+    """Views of the given keyframes, all cameras, in batches of at most `batch_size` images.
+
+    With a `damaged` dict, a keyframe whose images or calibration cannot be read is recorded
+    there (index -> error) and left out; without one the error is raised.
+    """
     batch: list[CameraView] = []
     for index in indices:
-        for view in camera_views(log, index, decode=decode, instances=instances):
+        try:
+            views = camera_views(log, index, decode=decode, instances=instances)
+        except (SensorLogError, CameraCalibrationError) as exc:
+            if damaged is None:
+                raise
+            damaged[index] = exc
+            continue
+        for view in views:
             batch.append(view)
             if len(batch) >= batch_size:
                 yield batch
@@ -70,15 +82,19 @@ def iter_view_batches(log: SceneLog, indices: Sequence[int], batch_size: int, *,
         yield batch
 
 
-def detect_keyframes(log: SceneLog, indices: Sequence[int], detector: DetectorBackend, *, batch_size: int = 6) -> dict[int, pa.Table]:
+def detect_keyframes(log: SceneLog, indices: Sequence[int], detector: DetectorBackend, *, batch_size: int = 6,
+                     damaged: dict[int, Cm3dError] | None = None) -> dict[int, pa.Table]:
     """Detections (DETECTION_SCHEMA) of every camera of the given keyframes, one table per keyframe.
 
-    Frames whose cameras find nothing get an empty table.
+    Frames whose cameras find nothing get an empty table. With a `damaged` dict, keyframes whose
+    images cannot be read are recorded there and get no table (iter_view_batches).
     """
     tables: dict[int, list[pa.Table]] = {i: [] for i in indices}
-    for batch in iter_view_batches(log, indices, batch_size, decode=detector.needs_pixels, instances=detector.is_oracle):
+    for batch in iter_view_batches(log, indices, batch_size, decode=detector.needs_pixels, instances=detector.is_oracle,
+                                   damaged=damaged):
         found = detector.detect(batch)
         for view, dets in zip(batch, found):
             tables[view.frame].append(detections_table([view], [dets], detector.name))
     logger.info("%s: %d keyframes of %s", detector.name, len(indices), log.name)
-    return {i: pa.concat_tables(t) if t else detections_table([], [], detector.name) for i, t in tables.items()}
+    return {i: pa.concat_tables(t) if t else detections_table([], [], detector.name) for i, t in tables.items()
+            if damaged is None or i not in damaged}
