@@ -8,6 +8,7 @@ import pyarrow as pa
 from assets._frames import frames_by_scene, scene_boxes
 from assets.partitions import SCENE_OF_FRAME, SCENES, frame_asset
 from assets.provenance import versioned_output
+from assets.retries import io_asset
 from cm3d_pipeline.boxes import empty_boxes
 from resources.sensor_logs import SensorLogStore
 
@@ -29,7 +30,7 @@ def ground_truth_boxes(
     })
     return versioned_output(context, out, {})
 
-@dg.asset(
+@io_asset(
     partitions_def=SCENES,
     ins={
         "ground_truth_boxes": dg.AssetIn(partition_mapping=SCENE_OF_FRAME),

@@ -10,6 +10,7 @@ single partition, and skips them (no stored value) when it covers a range.
 
 import dagster as dg
 
+from assets.retries import io_asset
 from cm3d_pipeline.scenes import frame_key
 
 SCENES = dg.DynamicPartitionsDefinition(name="scene")
@@ -64,9 +65,11 @@ def frame_asset(group_name: str, *, code_version: str, with_manifest: bool = Tru
     the scene_manifest of each frame's scene as an input, plus any other inputs and deps.
     Model stages pass the "gpu" pool and their k8s step tags (assets/placement.py).
 
+    Every per-frame stage reads logs or the label store: transient I/O errors are retried with
+    backoff, bad data fails at once (assets/retries.py).
     `code_version` is required: bump it whenever the stage's output can change
     (tests/pipeline/test_stage_versions.py fails when an output changes under the same version).
     """
     manifest = {"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME)} if with_manifest else {}
-    return dg.asset(partitions_def=FRAMES, ins={**manifest, **ins}, deps=deps, code_version=code_version,
+    return io_asset(partitions_def=FRAMES, ins={**manifest, **ins}, deps=deps, code_version=code_version,
                     group_name=group_name, backfill_policy=FRAME_BACKFILL, tags={FRAME_STAGE_TAG: ""}, pool=pool, op_tags=op_tags)

@@ -4,10 +4,11 @@ import dagster as dg
 
 from assets.partitions import SCENES
 from assets.provenance import versioned_output
+from assets.retries import io_asset
 from cm3d_pipeline.scenes import build_manifest
 from resources.sensor_logs import SensorLogStore
 
-@dg.asset(
+@io_asset(
     partitions_def=SCENES,
     code_version="2",
     group_name="scenes",

@@ -157,3 +157,21 @@ def existing_with_suffixes(stem: StoragePath, suffixes: tuple[str, ...]) -> list
         return []
     names = {k.rstrip("/").rsplit("/", 1)[-1] for k in keys}
     return [c for c in candidates if c.name in names]
+
+
+# OSErrors that say something about the data, not the network: retrying cannot help.
+_PERMANENT_OS_ERRORS = (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
+def is_transient(exc: BaseException) -> bool:
+    """True when `exc`, or an error it was raised from, is an I/O error worth retrying (a dropped
+    connection, a timeout, an object store's 5xx or throttling as fsspec raises them), not a missing
+    or forbidden file nor bad data."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        seen.add(id(current))
+        if isinstance(current, OSError) and not isinstance(current, _PERMANENT_OS_ERRORS):
+            return True
+        current = current.__cause__ or current.__context__
+    return False
