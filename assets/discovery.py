@@ -4,7 +4,9 @@ scene_log_sensor: new or changed `<scene>.mcap` -> add scene (and frame) partiti
 ingest_job for that scene. The cursor (scene -> file version) is stored by Dagster, so it
 survives restarts; a changed file is re-ingested. A badly named or invalid log is reported
 once (per version) and skipped; an incomplete one (still being copied: no end magic yet) is
-reported once and tried again every tick until it is whole; the others are registered meanwhile.
+reported once and tried again every tick until it is whole, or `rejected` once it has stayed
+unchanged for $CM3D_INCOMPLETE_LOG_TIMEOUT_S (default 3600 s; 0 = wait forever); the others are
+registered meanwhile.
 A report is a line in the tick log and an observation of scene_manifest (on the scene's
 partition, none for a bad name) with the file, its status and the problem, so the asset's page
 in the UI lists every log that was not registered and why.
@@ -14,6 +16,9 @@ scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its sce
 """
 
 import json
+import os
+import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import dagster as dg
@@ -30,7 +35,9 @@ from resources.sensor_logs import SensorLogStore
 
 RANGE_START_TAG = "dagster/asset_partition_range_start"
 SKIPPED_KEY = "~skipped"  # cursor entry of badly named files already reported ("~" cannot start a scene name)
-PENDING_KEY = "~pending"  # cursor entry of logs still being written (incomplete), already reported
+PENDING_KEY = "~pending"  # cursor entry of logs still being written (incomplete): scene -> [version, first seen at it, epoch s]
+INCOMPLETE_TIMEOUT_ENV = "CM3D_INCOMPLETE_LOG_TIMEOUT_S"
+DEFAULT_INCOMPLETE_TIMEOUT_S = 3600.0
 
 def _report(path: object, status: str, problem: str, scene: str | None = None) -> dg.AssetObservation:
     """The scene_manifest observation that records a log that was not registered."""
@@ -38,8 +45,35 @@ def _report(path: object, status: str, problem: str, scene: str | None = None) -
                                metadata={"log": str(path), "status": status, "problem": problem})
 
 
-def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
-    """The discovery sensor, launching `ingest_job` per new or changed scene."""
+def _waiting_since(entry: object, version: str, now: float) -> float:
+    """When an incomplete log was first seen at its current version (`entry`: the cursor's
+    [version, since]); `now` when it is new or has grown since."""
+    if isinstance(entry, list) and len(entry) == 2 and entry[0] == version:
+        return float(entry[1])
+    return now
+
+
+def incomplete_timeout_s() -> float:
+    """How long an incomplete log may stay unchanged before it is rejected: $CM3D_INCOMPLETE_LOG_TIMEOUT_S (0 = forever)."""
+    text = os.environ.get(INCOMPLETE_TIMEOUT_ENV, "").strip() or str(DEFAULT_INCOMPLETE_TIMEOUT_S)
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value >= 0:
+        raise Cm3dError(f"${INCOMPLETE_TIMEOUT_ENV}={text!r}: expected a number of seconds >= 0 (0 = wait forever)")
+    return value
+
+
+def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_interval_seconds: int = 30,
+                           incomplete_timeout_s: float = DEFAULT_INCOMPLETE_TIMEOUT_S,
+                           clock: Callable[[], float] = time.time) -> dg.SensorDefinition:
+    """The discovery sensor, launching `ingest_job` per new or changed scene.
+
+    A log that stays incomplete and unchanged (same size and mtime or ETag) for
+    `incomplete_timeout_s` (0 = forever) becomes `rejected` with the reason; it is tried again
+    when it changes.
+    """
 
     @dg.sensor(job=ingest_job, minimum_interval_seconds=minimum_interval_seconds, default_status=dg.DefaultSensorStatus.RUNNING)
     def scene_log_sensor(context: dg.SensorEvaluationContext, sensor_logs: SensorLogStore) -> dg.SensorResult:
@@ -56,8 +90,9 @@ def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_i
                 context.log.error(f"not registering {log_file.path}: {SCENE_NAME_RULE}; rename the file")
                 events.append(_report(log_file.path, "badly named", f"{SCENE_NAME_RULE}; rename the file"))
         reported = {f.path.name: f.version for f in skipped}
-        waiting: dict[str, str] = seen.pop(PENDING_KEY, {})
-        still_waiting: dict[str, str] = {}
+        waiting: dict[str, object] = seen.pop(PENDING_KEY, {})
+        still_waiting: dict[str, list] = {}
+        now = clock()
         new_scenes, frame_counts, run_requests = [], {}, []
         known = set(context.instance.get_dynamic_partitions(SCENES.name))
         for log_file in changed_logs(found, seen):
@@ -68,7 +103,15 @@ def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_i
                 if log_file.scene not in waiting:
                     context.log.warning(f"waiting for {log_file.path}: {exc.problem}; it is registered once complete")
                     events.append(_report(log_file.path, "waiting", exc.problem, log_file.scene))
-                still_waiting[log_file.scene] = log_file.version
+                since = _waiting_since(waiting.get(log_file.scene), log_file.version, now)
+                if incomplete_timeout_s > 0 and now - since >= incomplete_timeout_s:  # stopped growing: given up on
+                    seen[log_file.scene] = log_file.version
+                    problem = (f"{exc.problem}; unchanged for {now - since:.0f} s (limit {incomplete_timeout_s:g} s, "
+                               f"${INCOMPLETE_TIMEOUT_ENV}); re-copy the file")
+                    context.log.error(f"not registering {log_file.path}: {problem}")
+                    events.append(_report(log_file.path, "rejected", problem, log_file.scene))
+                    continue
+                still_waiting[log_file.scene] = [log_file.version, since]
                 continue
             except Cm3dError as exc:  # a bad log must not stop discovery of the others; reported once per version
                 seen[log_file.scene] = log_file.version

@@ -25,7 +25,7 @@ import dagster as dg  # noqa: E402
 
 from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes  # noqa: E402
 from assets.checks import ASSET_CHECKS  # noqa: E402
-from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor  # noqa: E402
+from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor, incomplete_timeout_s  # noqa: E402
 from assets.schedules import build_relabel_schedule, build_training_schedule  # noqa: E402
 from assets.training import TrainingGraph, build_training_graph, training_chain_sensor  # noqa: E402
 from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore  # noqa: E402
@@ -137,7 +137,7 @@ def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, o
         asset_checks=ASSET_CHECKS,
         schedules=schedules,
         sensors=[
-            build_scene_log_sensor(ingest_job, minimum_interval_seconds=interval),
+            build_scene_log_sensor(ingest_job, minimum_interval_seconds=interval, incomplete_timeout_s=incomplete_timeout_s()),
             build_scene_frames_sensor(frames_job, minimum_interval_seconds=interval),
             build_scene_rollup_sensor(frames_job, rollup_job),
             training_chain_sensor(training),

@@ -253,3 +253,30 @@ def test_resource_settings_file_round_trips_and_names_bad_fields(tmp_path: Path)
     with pytest.raises(Cm3dError, match="nms.bogus"):
         load_resource_settings(tmp_path)
     assert load_resource_settings(tmp_path / "none") == {}
+
+
+def test_a_log_that_stops_growing_while_incomplete_is_rejected_after_the_timeout(logs: Path, tmp_path: Path,
+                                                                                 instance: dg.DagsterInstance) -> None:
+    from assets.discovery import build_scene_log_sensor
+
+    data = write_tiny_log(tmp_path / "source" / "stalled.mcap", scene="stalled", num_keyframes=2).read_bytes()
+    target = logs / "stalled.mcap"
+    now = [1000.0]
+    sensor = build_scene_log_sensor(d.defs.resolve_job_def("ingest_job"), incomplete_timeout_s=600, clock=lambda: now[0])
+    statuses = []
+    cursor = None
+    for fraction, t in ((0.3, 1000.0), (0.5, 1500.0), (0.5, 2000.0), (0.5, 2101.0), (0.5, 2200.0)):
+        size = int(len(data) * fraction)
+        if not target.exists() or target.stat().st_size != size:  # rewritten only when it grows: same mtime otherwise
+            target.write_bytes(data[:size])
+        now[0] = t
+        result = _tick(sensor, instance, cursor, logs)
+        cursor = result.cursor
+        statuses += [(t, e.metadata["status"].value, e.metadata["problem"].value) for e in result.asset_events if e.partition == "stalled"]
+    # waiting once; it grew at t=1500, so the 600 s count from there: rejected at 2101, not reported again
+    assert [(t, s) for t, s, _ in statuses] == [(1000.0, "waiting"), (2101.0, "rejected")], statuses
+    assert "unchanged for 601 s" in statuses[1][2] and "CM3D_INCOMPLETE_LOG_TIMEOUT_S" in statuses[1][2]
+    target.write_bytes(data)  # copied again, whole: registered
+    now[0] = 2300.0
+    done = _tick(sensor, instance, cursor, logs)
+    assert [r.partition_key for r in done.run_requests] == ["stalled"]
