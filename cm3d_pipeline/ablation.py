@@ -137,8 +137,9 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--logs", type=Path, required=True, help="folder of <scene>.mcap logs (scenes with ground truth are evaluated)")
     parser.add_argument("--out", type=Path, required=True, help="folder for the rows' label stores, the Dagster instance and the table")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log)")
-    parser.add_argument("--detector", choices=("coco-ssd", "oracle", "grounding-dino", "owlv2"), default="coco-ssd",
-                        help="2D detector backend (default coco-ssd; oracle = projected ground truth, for synthetic data)")
+    parser.add_argument("--detector", choices=("coco-ssd+yolov4-tiny", "coco-ssd", "yolov4-tiny", "oracle", "grounding-dino", "owlv2"),
+                        default="coco-ssd+yolov4-tiny",
+                        help="2D detector backend (default coco-ssd+yolov4-tiny; oracle = projected ground truth, for synthetic data)")
     parser.add_argument("--weights", default="", help="model directory of grounding-dino / owlv2 / sam")
     parser.add_argument("--segmenter", choices=("grabcut", "box", "sam"), default="grabcut", help="segmenter backend (default grabcut)")
     parser.add_argument("--grabcut-crop-px", type=int, default=None,

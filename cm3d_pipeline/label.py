@@ -27,8 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs", required=True, help="folder or URL prefix (s3://bucket/logs) of <scene>.mcap logs")
     parser.add_argument("--labels", default=None, help="label store: a folder or URL prefix (default: $CM3D_HOME/labels)")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log in --logs)")
-    parser.add_argument("--detector", choices=("coco-ssd", "yolov4-tiny", "grounding-dino", "owlv2", "oracle"), default="coco-ssd",
-                        help="2D detector (default coco-ssd, offline; oracle = projected ground truth, synthetic data only)")
+    parser.add_argument("--detector", choices=("coco-ssd+yolov4-tiny", "coco-ssd", "yolov4-tiny", "grounding-dino", "owlv2", "oracle"),
+                        default="coco-ssd+yolov4-tiny",
+                        help="2D detector (default coco-ssd+yolov4-tiny, offline: both packaged COCO detectors pooled; "
+                             "oracle = projected ground truth, synthetic data only)")
     parser.add_argument("--detector-weights", default="", help="model directory of grounding-dino / owlv2")
     parser.add_argument("--segmenter", choices=("grabcut", "sam", "box"), default="grabcut", help="segmenter (default grabcut)")
     parser.add_argument("--segmenter-weights", default="", help="model directory of sam")

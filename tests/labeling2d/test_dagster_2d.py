@@ -42,7 +42,7 @@ def test_offline_defaults_materialize_both_assets(nusc_logs: Path, tmp_path: Pat
     store = LabelStore(tmp_path / "labels")
     dets = store.read("camera_detections", SCENE, "000")
     masks = store.read("camera_masks", SCENE, "000")
-    assert dets.num_rows >= 8 and set(dets.column("source").to_pylist()) == {"coco-ssd"}
+    assert dets.num_rows >= 8 and set(dets.column("source").to_pylist()) == {"coco-ssd+yolov4-tiny"}
     assert masks.num_rows == dets.num_rows and masks.column("x1").to_pylist() == dets.column("x1").to_pylist()
     assert min(masks.column("mask_area").to_pylist()) >= 0 and sum(masks.column("mask_area").to_pylist()) > 10_000
     mats = {m.asset_key.to_user_string(): m for m in (e.event_specific_data.materialization
@@ -56,7 +56,7 @@ def test_offline_defaults_materialize_both_assets(nusc_logs: Path, tmp_path: Pat
     assert len(mask_meta["overlay"].value) < 120_000
     overlay = Path(mask_meta["overlay_path"].value)
     assert overlay.is_file() and overlay.read_bytes()[:4] == b"\x89PNG" and overlay.is_relative_to(tmp_path / "labels")
-    assert mask_meta["detector"].value == "coco-ssd"
+    assert mask_meta["detector"].value == "coco-ssd+yolov4-tiny"
 
 
 def test_oracle_box_segmenter_is_marked(nusc_logs: Path, tmp_path: Path) -> None:
