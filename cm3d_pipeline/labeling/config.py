@@ -392,6 +392,10 @@ class TrackConfig:
             score is below `min_single_score` is dropped, and a gap of up to `max_gap_keyframes` inside a track is
             filled by interpolation (source "track_interpolated", the lower neighbouring score).
         min_single_score: that score.
+        track_score: switch; in a scene of several keyframes every box's score is multiplied by
+            n / (n + 1), n the keyframes its track was observed in (before any gap is filled): an
+            object found in many keyframes ranks above one found once, which AP rewards (a
+            one-keyframe track's score halves; the 2D score stays the other factor).
     """
 
     enabled: bool = True
@@ -404,6 +408,7 @@ class TrackConfig:
     traffic_facing: bool = True
     persistence: bool = True
     min_single_score: float = 0.3
+    track_score: bool = True
 
     def __post_init__(self) -> None:
         bad = {k: v for k, v in self.max_distance_m.items() if not v > 0}
@@ -473,7 +478,8 @@ class LabelingConfig:
 BEYOND_PAPER_STEPS = (("+ground", "ground.enabled"), ("+motion", "motion.enabled"), ("+heading_fit", "lift.heading_fit"),
                       ("+centre_fit", "lift.centre_fit"), ("+box_depth", "lift.box_depth"),
                       ("+lidar_proposals", "fusion.keep_unmatched_lidar"), ("+tracks", "tracks.enabled"), ("+static_boxes", "tracks.static_boxes"),
-                      ("+traffic_facing", "tracks.traffic_facing"), ("+persistence", "tracks.persistence"))
+                      ("+traffic_facing", "tracks.traffic_facing"), ("+persistence", "tracks.persistence"),
+                      ("+track_score", "tracks.track_score"))
 
 
 def ablation_configs() -> dict[str, LabelingConfig]:

@@ -189,12 +189,14 @@ def refine_scene(frames: Sequence[pa.Table], timestamps_ns: Sequence[int], ego_p
     for k in tracks:
         boxes = [{key: cols[f][key][r] for key in cols[f]} for f, r in zip(k.frames, k.rows)]
         cls = k.cls
+        if config.persistence and len(frames) > 1 and len(boxes) == 1 and boxes[0]["score"] < config.min_single_score:
+            stats["dropped_single_low_score"] += 1
+            continue
+        if config.track_score and len(frames) > 1:
+            _score_by_track(boxes, len(k.frames))
         if cls == AGNOSTIC_CLASS:  # LiDAR-only, class-agnostic labels have no prior to fit: left as they are
             for f, r, b in zip(k.frames, k.rows, boxes):
                 out[f].append((r, b))
-            continue
-        if config.persistence and len(frames) > 1 and len(boxes) == 1 and boxes[0]["score"] < config.min_single_score:
-            stats["dropped_single_low_score"] += 1
             continue
         for b in boxes:
             b["track_id"] = f"{scene}-{k.id}" if scene else str(k.id)
@@ -229,6 +231,14 @@ def refine_scene(frames: Sequence[pa.Table], timestamps_ns: Sequence[int], ego_p
     return SceneLabels(tables, stats)
 
 
+def _score_by_track(boxes: list[dict], seen: int) -> None:
+    """Scale each box's score by seen / (seen + 1), `seen` the keyframes its track was observed in:
+    an object found again and again ranks above one found once (in place)."""
+    factor = seen / (seen + 1.0)
+    for b in boxes:
+        b["score"] = float(b["score"]) * factor
+
+
 def _rows_of(k: Track, frames_of: list[int]) -> list[float]:
     """The keyframe row of each output box of a track; an interpolated box sorts after the keyframe's own."""
     row = dict(zip(k.frames, k.rows))
@@ -240,6 +250,20 @@ def _line_fit(t: NDArray, xy: NDArray) -> tuple[NDArray, NDArray]:
     tc = t - t.mean()
     v = (tc[:, None] * (xy - xy.mean(axis=0))).sum(axis=0) / (tc ** 2).sum()
     return xy.mean(axis=0), v
+
+
+_MIN_VELOCITY_CENTRES = 4  # a box's velocity fit takes at least this many of its track's centres (the nearest in time)
+
+
+def _robust_velocity(t: NDArray, xy: NDArray) -> NDArray:
+    """Theil-Sen velocity of (M, 2) centres at times t: the median over pairs of their slopes, so
+    that one misplaced centre in the window does not bend the fit (least squares for M = 2)."""
+    i, j = np.triu_indices(len(t), k=1)
+    dt = t[j] - t[i]
+    ok = dt > 0
+    if not ok.any():
+        return np.zeros(2)
+    return np.median((xy[j[ok]] - xy[i[ok]]) / dt[ok, None], axis=0)
 
 
 def _split_unconfirmed(tracks: list[Track], moving: dict[int, bool], evidence: "_Evidence") -> tuple[list[Track], dict[int, bool]]:
@@ -345,14 +369,15 @@ def _own_motion_moving(boxes: list[dict], motion: MotionConfig) -> bool:
 def _moving_boxes(k: Track, boxes: list[dict], cls: str, config: TrackConfig, motion: MotionConfig) -> None:
     """Velocity of each box: its own point motion where that agrees with the track (within 45
     degrees: sweeps 50 ms apart measure it better than centres 0.5 s apart), else the linear fit
-    of the track's centres within the time window; the heading along it."""
+    of the track's centres within the time window (Theil-Sen: robust to one misplaced centre);
+    the heading along it."""
     t, xy = np.asarray(k.times_s), np.asarray(k.xy)
     for i, b in enumerate(boxes):
         near = np.abs(t - t[i]) <= config.velocity_window_s
+        near[np.argsort(np.abs(t - t[i]), kind="stable")[:_MIN_VELOCITY_CENTRES]] = True  # track ends: one-sided, so wider
         own = np.array([b["vx"] or 0.0, b["vy"] or 0.0], dtype=np.float64)
         if near.sum() >= 2 and np.ptp(t[near]) > 0:
-            _, v = _line_fit(t[near], xy[near])
-            track_v = v
+            v = track_v = _robust_velocity(t[near], xy[near])
             if _moves(own, motion) and _agrees(own, v):
                 v = own
         else:

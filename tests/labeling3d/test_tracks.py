@@ -165,3 +165,18 @@ def test_bad_track_settings_name_the_field(field: str, value: object) -> None:
 
     with pytest.raises(LabelingConfigError, match=field.replace(".", r"\.")):
         LabelingConfig().with_overrides(**{field: value})
+
+
+def test_an_object_seen_in_many_keyframes_outranks_one_seen_once() -> None:
+    car = _car("car", 12.0, 4.0, 0.0)  # score 0.9, seen in every keyframe
+    once = {**_car("once", 30.0, -8.0, 0.0), "score": 0.9}
+    frames, times, poses, reader = _scene([car, once], seen={"once": [3]})
+    result = _refine(frames, times, poses, reader)
+    kept, lone = _rows_near(result, 12.0, 4.0), _rows_near(result, 30.0, -8.0)
+    assert {round(r["score"], 6) for r in kept} == {round(0.9 * N / (N + 1), 6)}
+    assert [round(r["score"], 6) for r in lone] == [0.45]  # 0.9 * 1 / 2: above min_single_score, so kept
+    off = _refine(frames, times, poses, reader, **{"tracks.track_score": False})
+    assert {r["score"] for r in _rows_near(off, 12.0, 4.0)} == {0.9}
+    single = refine_scene(frames[:1], times[:1], poses[:1], reader, None, PRIORS, LabelingConfig().tracks,
+                          LabelingConfig().motion, LabelingConfig().lift, scene="s", point_motion=False)
+    assert set(single.boxes[0].column("score").to_pylist()) == {0.9}  # one keyframe: no evidence either way

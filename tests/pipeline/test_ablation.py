@@ -16,7 +16,7 @@ def test_rows_are_cumulative_and_round_trip_as_overrides() -> None:
     rows = ablation_configs()
     assert list(rows) == ["baseline", "+prompts", "+accumulation", "+erosion", "+compensation", "+nms", "+late_fusion",
                           "+ground", "+motion", "+heading_fit", "+centre_fit", "+box_depth", "+lidar_proposals", "+tracks",
-                          "+static_boxes", "+traffic_facing", "+persistence"]
+                          "+static_boxes", "+traffic_facing", "+persistence", "+track_score"]
     assert not rows["baseline"].nms.enabled and rows["+late_fusion"].fusion.enabled and rows["+late_fusion"].lift.compensate_medoid
     for config in rows.values():
         assert LabelingConfig().with_overrides(**json.loads(json.dumps(flat_overrides(config)))) == config
