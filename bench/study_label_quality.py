@@ -158,7 +158,7 @@ def main() -> None:
     ap.add_argument("--av2", type=Path, default=None, help="an AV2 log or split folder: study its annotated sweeps instead")
     ap.add_argument("--logs", type=Path, default=None,
                     help="a folder of imported cm3d logs (e.g. `cm3d import nuscenes` of scene-0523): study them instead")
-    ap.add_argument("--detector", default="oracle", choices=("oracle", "coco-ssd", "yolov4-tiny"))
+    ap.add_argument("--detector", default="oracle", choices=("oracle", "coco-ssd", "yolov4-tiny", "coco-ssd+yolov4-tiny"))
     ap.add_argument("--segmenter", default="grabcut", choices=("grabcut", "box"))
     ap.add_argument("--grabcut-crop-px", type=int, default=128)
     ap.add_argument("--oracle-noise", type=float, default=0.05, help="oracle box noise (the ablation's 0.05; 0 = exact boxes)")

@@ -192,14 +192,14 @@ def refine_scene(frames: Sequence[pa.Table], timestamps_ns: Sequence[int], ego_p
         if config.persistence and len(frames) > 1 and len(boxes) == 1 and boxes[0]["score"] < config.min_single_score:
             stats["dropped_single_low_score"] += 1
             continue
+        for b in boxes:
+            b["track_id"] = f"{scene}-{k.id}" if scene else str(k.id)
         if config.track_score and len(frames) > 1:
             _score_by_track(boxes, len(k.frames))
         if cls == AGNOSTIC_CLASS:  # LiDAR-only, class-agnostic labels have no prior to fit: left as they are
             for f, r, b in zip(k.frames, k.rows, boxes):
                 out[f].append((r, b))
             continue
-        for b in boxes:
-            b["track_id"] = f"{scene}-{k.id}" if scene else str(k.id)
         if moving[k.id]:
             stats["moving_tracks"] += 1
             _moving_boxes(k, boxes, cls, config, motion)

@@ -251,12 +251,13 @@ def test_ablation_rows_add_each_switch_beyond_the_paper() -> None:
     names = list(rows)
     assert names[:7] == ["baseline", "+prompts", "+accumulation", "+erosion", "+compensation", "+nms", "+late_fusion"]
     assert names[7:] == ["+ground", "+motion", "+heading_fit", "+centre_fit", "+box_depth", "+lidar_proposals", "+tracks",
-                         "+static_boxes", "+traffic_facing", "+persistence"]
+                         "+static_boxes", "+traffic_facing", "+persistence", "+track_score"]
     paper = rows["+late_fusion"]
     assert not (paper.ground.enabled or paper.motion.enabled or paper.lift.heading_fit or paper.lift.centre_fit
                 or paper.lift.box_depth or paper.fusion.keep_unmatched_lidar or paper.tracks.enabled
-                or paper.tracks.static_boxes or paper.tracks.traffic_facing or paper.tracks.persistence)
-    assert rows["+persistence"] == LabelingConfig()  # the last row is the defaults
+                or paper.tracks.static_boxes or paper.tracks.traffic_facing or paper.tracks.persistence
+                or paper.tracks.track_score)
+    assert rows["+track_score"] == LabelingConfig()  # the last row is the defaults
 
 
 def test_the_new_switches_enter_the_provenance_of_the_stages_that_read_them(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from cm3d_pipeline.synth.faults import corrupt_jpeg
 REPO = Path(__file__).resolve().parents[2]
 LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 BROKEN = "aaa-broken"  # sorts first: its failure must not stop the scene after it
-CLASS_AGNOSTIC_MAP = 0.0971  # the LiDAR-only labels of the two keyframes against their 60 evaluable GT boxes
+CLASS_AGNOSTIC_MAP = 0.1037  # the LiDAR-only labels of the two keyframes against their 60 evaluable GT boxes
 
 
 def _cm3d(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
@@ -56,10 +57,12 @@ def test_a_lidar_only_log_is_labeled_class_agnostic_and_a_broken_one_beside_it_i
     store = LabelStore(root / "labels")
     fused, bev = dict(store.iter_frames("fused_pseudo_labels", LOG_ID)), dict(store.iter_frames("bev_boxes", LOG_ID))
     assert sorted(fused) == ["000", "001"]
+    seen = Counter(t for table in fused.values() for t in table.column("track_id").to_pylist())
     for frame, table in fused.items():  # the LiDAR-only boxes themselves (scores calibrated: identity when not fitted)
         assert set(table.column("class").to_pylist()) == {"object"}
         np.testing.assert_allclose(table.column("x").to_numpy(), bev[frame].column("x").to_numpy())
-        np.testing.assert_allclose(table.column("score").to_numpy(), bev[frame].column("score").to_numpy(), atol=1e-6)
+        by_track = np.array([seen[t] / (seen[t] + 1) for t in table.column("track_id").to_pylist()])  # tracks.track_score
+        np.testing.assert_allclose(table.column("score").to_numpy(), bev[frame].column("score").to_numpy() * by_track, atol=1e-6)
     metrics = store.read("pseudo_label_eval", LOG_ID)
     assert metrics["class_agnostic_boxes"] == 26 and metrics["class_agnostic"]["mAP"] == pytest.approx(CLASS_AGNOSTIC_MAP, abs=0.003)
 
