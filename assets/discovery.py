@@ -19,14 +19,10 @@ import json
 import os
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import dagster as dg
 
-if TYPE_CHECKING:  # the class dg.define_asset_job returns; Dagster exports the function only
-    from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
-
-from assets.partitions import FRAME_KEYS, SCENES, missing_frame_keys, scene_frame_range_tags
+from assets.partitions import FRAME_KEYS, SCENES, AssetJob, missing_frame_keys, scene_frame_range_tags
 from cm3d_pipeline.errors import Cm3dError, IncompleteLogError
 from cm3d_pipeline.scenes import SCENE_NAME_RULE, changed_logs, frame_key
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -65,7 +61,7 @@ def incomplete_timeout_s() -> float:
     return value
 
 
-def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_interval_seconds: int = 30,
+def build_scene_log_sensor(ingest_job: AssetJob, minimum_interval_seconds: int = 30,
                            incomplete_timeout_s: float = DEFAULT_INCOMPLETE_TIMEOUT_S,
                            clock: Callable[[], float] = time.time) -> dg.SensorDefinition:
     """The discovery sensor, launching `ingest_job` per new or changed scene.
@@ -136,7 +132,7 @@ def build_scene_log_sensor(ingest_job: "UnresolvedAssetJobDefinition", minimum_i
 
     return scene_log_sensor
 
-def build_scene_frames_sensor(frames_job: "UnresolvedAssetJobDefinition", minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
+def build_scene_frames_sensor(frames_job: AssetJob, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
     """Launch `frames_job` over all frames of each scene whose manifest was materialized.
 
     The cursor is the storage id of the last manifest materialization handled, so every
@@ -166,7 +162,7 @@ def build_scene_frames_sensor(frames_job: "UnresolvedAssetJobDefinition", minimu
     return scene_frames_sensor
 
 
-def build_scene_rollup_sensor(frames_job: "UnresolvedAssetJobDefinition", rollup_job: "UnresolvedAssetJobDefinition") -> dg.SensorDefinition:
+def build_scene_rollup_sensor(frames_job: AssetJob, rollup_job: AssetJob) -> dg.SensorDefinition:
     """Launch `rollup_job` for the scene of each successful `frames_job` run."""
 
     @dg.run_status_sensor(run_status=dg.DagsterRunStatus.SUCCESS, monitored_jobs=[frames_job], request_job=rollup_job,

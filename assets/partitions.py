@@ -26,6 +26,10 @@ SCENE_FRAMES = dg.MultiPartitionMapping({
     "frame": dg.DimensionPartitionMapping("frame", dg.AllPartitionMapping()),
 })
 
+# The class dg.define_asset_job returns (the sensors' and schedules' jobs): Dagster exports the
+# function, not the class, so it is taken from a throwaway call rather than from dagster._core.
+AssetJob = type(dg.define_asset_job("_asset_job_type"))
+
 # Every per-frame labeling stage carries this tag: `dagster asset materialize --select "tag:cm3d/frame_stage"`.
 FRAME_STAGE_TAG = "cm3d/frame_stage"
 

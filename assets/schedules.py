@@ -10,14 +10,11 @@ in flight are left to it, and at most `max_scenes_per_tick` are requested.
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import dagster as dg
 
-if TYPE_CHECKING:  # the class dg.define_asset_job returns; Dagster exports the function only
-    from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
-
-from assets.partitions import scene_frame_range_tags
+from assets.partitions import AssetJob, scene_frame_range_tags
 from assets.staleness import downstream_closure, scene_of_run, stale_scenes
 
 IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
@@ -37,7 +34,7 @@ def _frames_per_scene(instance: dg.DagsterInstance, resources: dict[str, Any]) -
     return counts, unknown
 
 
-def build_relabel_schedule(frames_job: "UnresolvedAssetJobDefinition", frame_assets: list[dg.AssetsDefinition],
+def build_relabel_schedule(frames_job: AssetJob, frame_assets: list[dg.AssetsDefinition],
                            resources: dict[str, Any], *, cron: str = "0 2 * * *", max_scenes_per_tick: int = 20,
                            default_status: dg.DefaultScheduleStatus = dg.DefaultScheduleStatus.STOPPED) -> dg.ScheduleDefinition:
     """The relabel schedule over `frame_assets`, judging staleness against `resources` (the code location's)."""
