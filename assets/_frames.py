@@ -8,9 +8,9 @@ import dagster as dg
 import pyarrow as pa
 
 from cm3d_pipeline.boxes import empty_boxes
-from cm3d_pipeline.errors import Cm3dError, PartitionError, SensorLogError
+from cm3d_pipeline.errors import Cm3dError, PartitionError
 from cm3d_pipeline.failures import FrameFailure, split_failures
-from cm3d_pipeline.labeling.detectors.errors import CameraCalibrationError
+from cm3d_pipeline.labeling.detectors.errors import FRAME_DATA_ERRORS
 from cm3d_pipeline.scenes import frame_index
 from resources.label_store import split_partition_key
 
@@ -73,35 +73,31 @@ def scene_failures(scene: str, values: dict[str, Any]) -> dict[str, FrameFailure
             if isinstance(v, FrameFailure) and split_partition_key(k)[0] == scene}
 
 
-# What a damaged keyframe raises: its log data at fault, not the run's settings.
-FRAME_DATA_ERRORS = (SensorLogError, CameraCalibrationError)
-
-
 class FrameValues:
     """The values one per-frame stage run returns: each frame's value, or its FrameFailure.
 
     A frame whose own data is damaged (FRAME_DATA_ERRORS) or whose upstream value is a failure
     gets a FrameFailure (logged, and in the partition's metadata: stage, error, file, topic,
-    time) and the run goes on; `result` raises only when no requested frame landed.
+    time) and the run goes on; `result` raises only when no requested frame landed. A stage
+    stores each frame's value in `values` itself (`attempt` only runs it).
     """
 
     def __init__(self, context: dg.AssetExecutionContext, stage: str) -> None:
         self.context, self.stage = context, stage
         self.values: dict[str, Any] = {}
 
-    def compute(self, key: str, fn: Callable[[], Any], *upstream: Any) -> Any | None:
-        """Store fn()'s value under `key` and return it; None when the frame failed (stored as such)."""
+    def attempt(self, key: str, fn: Callable[[], Any], *upstream: Any) -> Any | None:
+        """fn()'s result for frame `key`; None when an upstream value is a failure or fn raises on
+        damaged data (the frame's failure is then recorded)."""
         failure = next((u for u in upstream if isinstance(u, FrameFailure)), None)
-        if failure is None:
-            try:
-                value = fn()
-            except FRAME_DATA_ERRORS as exc:
-                self.fail(key, exc)
-                return None
-            self.values[key] = value
-            return value
-        self.fail(key, failure)
-        return None
+        if failure is not None:
+            self.fail(key, failure)
+            return None
+        try:
+            return fn()
+        except FRAME_DATA_ERRORS as exc:
+            self.fail(key, exc)
+            return None
 
     def fail(self, key: str, cause: Cm3dError | FrameFailure) -> None:
         """Record that frame `key` failed: here (an error) or upstream (a failure passed on)."""

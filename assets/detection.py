@@ -92,7 +92,7 @@ def camera_masks(
             for key, index in frames:
                 if key not in camera_detections:
                     raise PartitionError(key, "camera_detections is not materialized for this frame; materialize it first")
-                segmented = out.compute(key, lambda: segment_frame_detections(log, index, camera_detections[key], model),
+                segmented = out.attempt(key, lambda: segment_frame_detections(log, index, camera_detections[key], model),
                                         camera_detections[key])
                 if segmented is None:
                     continue

@@ -45,8 +45,10 @@ def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, 
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
-                out.compute(key, lambda: accumulate_sweeps(log.sweeps(index, cfg.effective_num_sweeps, cfg.direction),
-                                                           log.T_ego_from_lidar, ego_radius_m=cfg.ego_radius_m))
+                points = out.attempt(key, lambda: accumulate_sweeps(log.sweeps(index, cfg.effective_num_sweeps, cfg.direction),
+                                                                    log.T_ego_from_lidar, ego_radius_m=cfg.ego_radius_m))
+                if points is not None:
+                    out.values[key] = points
     values = out.result()
     sizes = [len(v) for v in values.values() if isinstance(v, np.ndarray)]
     context.add_output_metadata({"frames": len(values), "points_mean": float(np.mean(sizes)) if sizes else 0.0,
@@ -71,7 +73,7 @@ def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings,
             for key, index in frames:
                 masks = camera_masks.get(key, MASK_SCHEMA.empty_table())
                 points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
-                result = frame_values.compute(key, lambda: lift_frame(masks, points, FrameGeometry.from_log(log, index), lanes, priors,
+                result = frame_values.attempt(key, lambda: lift_frame(masks, points, FrameGeometry.from_log(log, index), lanes, priors,
                                                                       cfg.lift, ground=cfg.ground, motion=cfg.motion), masks, points)
                 if result is None:
                     continue
@@ -97,7 +99,9 @@ def nms_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, f
     cfg = labeling.config().nms
     values = FrameValues(context, "nms_cuboids")
     for key, table in frame_cuboids.items():
-        values.compute(key, lambda: nms_3d(table, cfg.thresholds_m2) if cfg.enabled else table, table)
+        kept = values.attempt(key, lambda: nms_3d(table, cfg.thresholds_m2) if cfg.enabled else table, table)
+        if kept is not None:
+            values.values[key] = kept
     out = values.result()
     before, after = (sum(t.num_rows for t in tables.values() if isinstance(t, pa.Table)) for tables in (frame_cuboids, out))
     context.add_output_metadata({"frames": len(out), "boxes_in": before, "boxes_out": after, "enabled": cfg.enabled})
@@ -126,7 +130,7 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
         with sensor_logs.open(scene) as log:
             for key, index in frames:
                 points = lidar_sweeps.get(key, np.zeros((0, 5), np.float32))
-                result = values.compute(key, lambda: _bev_frame(log, index, points, cfg, model), points)
+                result = values.attempt(key, lambda: _bev_frame(log, index, points, cfg, model), points)
                 if result is None:
                     continue
                 values.values[key], backend = result.boxes, result.backend

@@ -527,19 +527,22 @@ def refine_log_scene(log: "SceneLog", frames: Sequence[pa.Table], config: Labeli
         sweep = log.sweeps(index, 1)[0]
         return transform_points(sweep.T_global_from_ego @ log.T_ego_from_lidar, sweep.points[:, :3])
 
-    poses = [_pose_or_none(log, i, i in damaged) for i in range(len(refs))]
-    known = [i for i, p in enumerate(poses) if p is not None]
-    poses = [p if p is not None else poses[min(known, key=lambda k: abs(k - i))] for i, p in enumerate(poses)] if known else poses
+    poses = _keyframe_poses(log, len(refs), damaged)
     return refine_scene(frames, [r.lidar_timestamp_ns for r in refs], poses, points, lanes, priors, config.tracks,
                         config.motion, config.lift, scene=log.scene,
                         point_motion=config.motion.enabled and config.sweeps.effective_num_sweeps > 1)
 
 
-def _pose_or_none(log: "SceneLog", index: int, damaged: bool) -> NDArray | None:
-    """A keyframe's ego pose; None for a damaged keyframe whose pose cannot be read (the nearest one stands in)."""
-    try:
-        return log.keyframe_poses(index)[0]
-    except SensorLogError:
-        if not damaged:
-            raise
-        return None
+def _keyframe_poses(log: "SceneLog", count: int, damaged: frozenset[int] | set[int]) -> list[NDArray]:
+    """Every keyframe's ego pose; a damaged keyframe whose pose cannot be read takes the nearest
+    readable keyframe's (it has no labels or points, only a place in the scene's time line)."""
+    poses: dict[int, NDArray] = {}
+    for index in range(count):
+        try:
+            poses[index] = log.keyframe_poses(index)[0]
+        except SensorLogError:
+            if index not in damaged:
+                raise
+    if not poses:
+        raise SensorLogError(log.path, "no keyframe has a readable ego pose")
+    return [poses.get(i, poses[min(poses, key=lambda k: abs(k - i))]) for i in range(count)]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.errors import Cm3dError, SensorLogError
 
 
 class ModelWeightsError(Cm3dError):
@@ -35,3 +35,8 @@ class BackendConfigError(Cm3dError):
 
     def __init__(self, backend: str, field: str, value: object, expected: str) -> None:
         super().__init__(f"{backend} backend: {field}={value!r} is invalid; expected {expected}")
+
+
+# What reading one keyframe's own data raises when that data is damaged (not the run's settings):
+# the keyframe fails alone (iter_view_batches, the per-frame assets).
+FRAME_DATA_ERRORS = (SensorLogError, CameraCalibrationError)

@@ -7,9 +7,9 @@ from collections.abc import Iterator, Sequence
 
 import pyarrow as pa
 
-from cm3d_pipeline.errors import Cm3dError, SensorLogError
+from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.labeling.detectors.base import CameraView, DetectorBackend, detections_table
-from cm3d_pipeline.labeling.detectors.errors import CameraCalibrationError
+from cm3d_pipeline.labeling.detectors.errors import FRAME_DATA_ERRORS, CameraCalibrationError
 from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.sensors.records import Keyframe
 
@@ -68,7 +68,7 @@ def iter_view_batches(log: SceneLog, indices: Sequence[int], batch_size: int, *,
     for index in indices:
         try:
             views = camera_views(log, index, decode=decode, instances=instances)
-        except (SensorLogError, CameraCalibrationError) as exc:
+        except FRAME_DATA_ERRORS as exc:
             if damaged is None:
                 raise
             damaged[index] = exc
