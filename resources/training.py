@@ -43,7 +43,7 @@ class DetectorTraining(dg.ConfigurableResource):
     def config(self, **stage: object) -> TrainingConfig:
         """The shared config with one stage's dotted overrides (None values keep the shared ones)."""
         base = self._config if self._config is not None else self.base_config()
-        return base.with_overrides(**stage)
+        return base.with_overrides(**{k: v for k, v in stage.items() if v is not None})
 
 
 class LabelStoreRoot(dg.ConfigurableResource):

@@ -8,15 +8,15 @@ Configs round-trip through plain dicts (`to_dict` / `from_dict`) for run metadat
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from cm3d_pipeline import config_codec
 from cm3d_pipeline.classes import CLASSES
 from cm3d_pipeline.errors import ConfigValueError
+from cm3d_pipeline.sensors.records import SweepDirection
 
-SweepDirection = Literal["past", "future"]
 PriorTable = Literal["llm", "dataset_mean"]
 BevBackend = Literal["components", "sam"]
 CalibrationMethod = Literal["temperature", "linear"]
@@ -443,35 +443,16 @@ class LabelingConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable dict (tuples become lists, inf becomes the string "inf")."""
-        return _jsonable(dataclasses.asdict(self))
+        return config_codec.to_plain(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "LabelingConfig":
         """Inverse of to_dict; unknown keys raise LabelingConfigError."""
-        parts = {"sweeps": SweepConfig, "ground": GroundConfig, "motion": MotionConfig, "lift": LiftConfig, "nms": NmsConfig, "bev": BevConfig, "fusion": FusionConfig,
-                 "tracks": TrackConfig}
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key == "synonym_prompts":
-                kwargs[key] = bool(value)
-            elif key in parts:
-                kwargs[key] = _build(parts[key], key, value)
-            else:
-                raise LabelingConfigError(key, value, "unknown field")
-        return cls(**kwargs)
+        return config_codec.from_plain(cls, data, LabelingConfigError)
 
     def with_overrides(self, **dotted: Any) -> "LabelingConfig":
         """A copy with fields replaced, e.g. with_overrides(**{"nms.enabled": False})."""
-        data = self.to_dict()
-        for key, value in dotted.items():
-            head, _, tail = key.partition(".")
-            if not tail:
-                data[head] = value
-            elif head in data and isinstance(data[head], dict) and tail in data[head]:
-                data[head][tail] = value
-            else:
-                raise LabelingConfigError(key, value, "unknown field")
-        return LabelingConfig.from_dict(data)
+        return config_codec.with_overrides(self, LabelingConfigError, **dotted)
 
 
 # The switches beyond the paper, in the order the ablation adds them after the paper's rows.
@@ -500,33 +481,3 @@ def ablation_configs() -> dict[str, LabelingConfig]:
         current = current.with_overrides(**{switch: True})
         rows[name] = current
     return rows
-
-
-def _build(cls: type, name: str, value: Any) -> Any:
-    if not isinstance(value, dict):
-        raise LabelingConfigError(name, value, "must be an object")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(value) - names)
-    if unknown:
-        raise LabelingConfigError(f"{name}.{unknown[0]}", value[unknown[0]], "unknown field")
-    kwargs = {k: _unjson(v) for k, v in value.items()}
-    for name in ("lane_heading_classes", "heading_fit_classes", "along_heading_classes"):
-        if name in kwargs:
-            kwargs[name] = tuple(kwargs[name])
-    return cls(**kwargs)
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and math.isinf(value):
-        return "inf" if value > 0 else "-inf"
-    return value
-
-
-def _unjson(value: Any) -> Any:
-    if value in ("inf", "-inf"):
-        return float(value)
-    return value

@@ -11,7 +11,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Literal
+from typing import Any, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -34,11 +34,11 @@ from cm3d_pipeline.sensors.records import (
     Lane,
     LidarSweep,
     SceneInfo,
+    SweepDirection,
 )
 
 logger = logging.getLogger(__name__)
 
-SweepDirection = Literal["past", "future"]
 
 
 def _ns(stamp: Any) -> int:

@@ -9,6 +9,8 @@ import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
+SweepDirection = Literal["past", "future"]  # which neighbouring sweeps a keyframe accumulates
+
 LaneKind = Literal["lane", "lane_connector"]
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cm3d_pipeline import config_codec
 from cm3d_pipeline.errors import ConfigValueError
 from cm3d_pipeline.geometry import make_transform, yaw_to_quat
 
@@ -357,7 +358,7 @@ class SynthConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON types: the fields (tuples as lists) plus the derived values under "derived"."""
-        out = _plain(dataclasses.asdict(self))
+        out = config_codec.to_plain(self)
         out["derived"] = {
             "sweep_period_ns": self.timing.sweep_period_ns,
             "num_sweeps": self.timing.num_sweeps,
@@ -376,38 +377,4 @@ class SynthConfig:
         Raises:
             SynthConfigError: an unknown field name or a value out of range.
         """
-        parts = {"timing": TimingConfig, "lidar": LidarConfig, "camera": CameraConfig, "road": RoadConfig,
-                 "population": PopulationConfig}
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key == "derived":
-                continue
-            if key in parts:
-                kwargs[key] = _build(parts[key], value, key)
-            elif key == "annotation_margin_m":
-                kwargs[key] = float(value)
-            else:
-                raise SynthConfigError(key, value, "unknown field")
-        return cls(**kwargs)
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
-def _build(kind: type, values: dict[str, Any], where: str) -> Any:
-    names = {f.name for f in dataclasses.fields(kind)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise SynthConfigError(f"{where}.{unknown[0]}", values[unknown[0]], "unknown field")
-    kwargs = dict(values)
-    if kind is CameraConfig and "rig" in kwargs:
-        kwargs["rig"] = tuple(CameraMount(**m) for m in kwargs["rig"])
-    for name in ("mount_xyz_m",):
-        if name in kwargs:
-            kwargs[name] = tuple(float(v) for v in kwargs[name])
-    return kind(**kwargs)
+        return config_codec.from_plain(cls, {k: v for k, v in data.items() if k != "derived"}, SynthConfigError)

@@ -10,13 +10,13 @@ Dagster metadata.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any, Literal
 
+from cm3d_pipeline import config_codec
 from cm3d_pipeline.classes import CLASS_INDEX
 from cm3d_pipeline.errors import ConfigValueError
 from cm3d_pipeline.labeling.config import NMS_THRESHOLDS_M2
@@ -343,8 +343,6 @@ _PARTS: dict[str, type] = {
     "grid": GridConfig, "model": ModelConfig, "data": DataConfig, "targets": TargetConfig,
     "loss": LossConfig, "decode": DecodeConfig, "augment": AugmentConfig, "optim": OptimConfig,
 }
-# Fields whose values are tuples of tuples (JSON gives lists of lists).
-_NESTED_TUPLES = {"task_groups"}
 
 
 @dataclass(frozen=True)
@@ -404,7 +402,7 @@ class TrainingConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable dict (tuples become lists)."""
-        return _jsonable(dataclasses.asdict(self))
+        return config_codec.to_plain(self)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -412,30 +410,11 @@ class TrainingConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainingConfig":
         """Inverse of to_dict; unknown keys raise TrainingConfigError."""
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key == "preset":
-                kwargs[key] = str(value)
-            elif key in _PARTS:
-                kwargs[key] = _build(_PARTS[key], key, value)
-            else:
-                raise TrainingConfigError(key, value, "unknown field")
-        return cls(**kwargs)
+        return config_codec.from_plain(cls, data, TrainingConfigError)
 
     def with_overrides(self, **dotted: Any) -> "TrainingConfig":
         """A copy with fields replaced, e.g. with_overrides(**{"optim.epochs": 5})."""
-        data = self.to_dict()
-        for key, value in dotted.items():
-            if value is None:
-                continue
-            head, _, tail = key.partition(".")
-            if not tail and head == "preset":
-                data[head] = value
-            elif head in data and isinstance(data[head], dict) and tail in data[head]:
-                data[head][tail] = _jsonable(value)
-            else:
-                raise TrainingConfigError(key, value, "unknown field")
-        return TrainingConfig.from_dict(data)
+        return config_codec.with_overrides(self, TrainingConfigError, **dotted)
 
     @classmethod
     def preset_config(cls, name: str) -> "TrainingConfig":
@@ -463,31 +442,3 @@ def preset_names() -> list[str]:
     return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
 
 
-def _build(cls: type, name: str, value: Any) -> Any:
-    if not isinstance(value, dict):
-        raise TrainingConfigError(name, value, "must be an object")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(value) - set(fields))
-    if unknown:
-        raise TrainingConfigError(f"{name}.{unknown[0]}", value[unknown[0]], "unknown field")
-    kwargs = {}
-    for key, v in value.items():
-        if key in _NESTED_TUPLES:
-            v = tuple(tuple(g) for g in v)
-        elif isinstance(v, list):
-            v = tuple(v)
-        elif isinstance(v, dict):
-            v = dict(v)
-        kwargs[key] = v
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:
-        raise TrainingConfigError(name, value, f"malformed section ({exc})") from exc
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
