@@ -10,8 +10,11 @@ registered meanwhile.
 A report is a line in the tick log and an observation of scene_manifest (on the scene's
 partition, none for a bad name) with the file, its status and the problem, so the asset's page
 in the UI lists every log that was not registered and why.
+A log whose scene_manifest was already materialized from that same file version (by `cm3d
+label` or `cm3d demo`, which run the DAG without the daemon) is taken as ingested, not run again.
 scene_frames_sensor: a scene_manifest materialization -> one frames_job run over all frames of
-that scene (a single-run partition range).
+that scene (a single-run partition range), unless the scene's frames were already labeled after
+that manifest (a local run did it).
 scene_rollup_sensor: a successful frames_job run -> scene_rollup_job for its scene.
 """
 
@@ -23,6 +26,7 @@ from collections.abc import Callable
 import dagster as dg
 
 from assets.partitions import FRAME_KEYS, SCENES, AssetJob, missing_frame_keys, scene_frame_range_tags
+from assets.scenes import LOG_VERSIONS
 from cm3d_pipeline.errors import Cm3dError, IncompleteLogError
 from cm3d_pipeline.scenes import SCENE_NAME_RULE, changed_logs, frame_key
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -92,6 +96,9 @@ def build_scene_log_sensor(ingest_job: AssetJob, minimum_interval_seconds: int =
         new_scenes, frame_counts, run_requests = [], {}, []
         known = set(context.instance.get_dynamic_partitions(SCENES.name))
         for log_file in changed_logs(found, seen):
+            if log_file.scene in known and _ingested(context.instance, log_file.scene, log_file.version):
+                seen[log_file.scene] = log_file.version  # a local run ingested this version: nothing to do
+                continue
             try:
                 with SceneLog(log_file.path) as log:
                     frame_counts[log_file.scene] = log.num_keyframes
@@ -132,11 +139,30 @@ def build_scene_log_sensor(ingest_job: AssetJob, minimum_interval_seconds: int =
 
     return scene_log_sensor
 
-def build_scene_frames_sensor(frames_job: AssetJob, minimum_interval_seconds: int = 30) -> dg.SensorDefinition:
+def _ingested(instance: dg.DagsterInstance, scene: str, version: str) -> bool:
+    """Whether the scene's latest scene_manifest was made from this version of its log."""
+    records = instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey("scene_manifest"), asset_partitions=[scene]), limit=1).records
+    if not records or records[0].asset_materialization is None:
+        return False
+    versions = records[0].asset_materialization.metadata.get(LOG_VERSIONS)
+    return versions is not None and versions.value.get(scene) == version
+
+
+def _labeled_since(instance: dg.DagsterInstance, scene: str, storage_id: int, last_frame_asset: dg.AssetKey) -> bool:
+    """Whether the scene's first keyframe got `last_frame_asset` after the manifest materialization `storage_id`."""
+    return bool(instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=last_frame_asset, asset_partitions=[f"{frame_key(0)}|{scene}"], after_storage_id=storage_id),
+        limit=1).records)
+
+
+def build_scene_frames_sensor(frames_job: AssetJob, minimum_interval_seconds: int = 30,
+                              last_frame_asset: str = "fused_pseudo_labels") -> dg.SensorDefinition:
     """Launch `frames_job` over all frames of each scene whose manifest was materialized.
 
     The cursor is the storage id of the last manifest materialization handled, so every
-    scene gets its run even when several manifests land between two ticks.
+    scene gets its run even when several manifests land between two ticks. A scene whose first
+    keyframe already has `last_frame_asset` newer than the manifest is skipped (labeled locally).
     """
 
     @dg.sensor(job=frames_job, minimum_interval_seconds=minimum_interval_seconds, default_status=dg.DefaultSensorStatus.RUNNING)
@@ -154,6 +180,8 @@ def build_scene_frames_sensor(frames_job: AssetJob, minimum_interval_seconds: in
             num_frames = counts.value.get(scene) if counts is not None and scene else None
             if not num_frames:
                 context.log.warning(f"scene_manifest materialization {record.storage_id} has no keyframe count for {scene!r}")
+                continue
+            if _labeled_since(context.instance, scene, record.storage_id, dg.AssetKey(last_frame_asset)):
                 continue
             requests.append(dg.RunRequest(run_key=f"{scene}@{record.storage_id}", tags=scene_frame_range_tags(scene, num_frames)))
         return dg.SensorResult(run_requests=requests, cursor=str(after) if after is not None else None,

@@ -6,7 +6,10 @@ from assets.partitions import SCENES
 from assets.provenance import versioned_output
 from assets.retries import io_asset
 from cm3d_pipeline.scenes import build_manifest
+from cm3d_pipeline.storage import file_version
 from resources.sensor_logs import SensorLogStore
+
+LOG_VERSIONS = "log_versions"
 
 @io_asset(
     partitions_def=SCENES,
@@ -21,14 +24,17 @@ def scene_manifest(context: dg.AssetExecutionContext, sensor_logs: SensorLogStor
     Its data version is its content's digest (without the log's path), so a changed log marks the
     scene's frames stale.
     """
-    out = {}
+    out, versions = {}, {}
     for scene in context.partition_keys:
+        versions[scene] = file_version(sensor_logs.path(scene))  # before reading: a later change re-ingests
         with sensor_logs.open(scene) as log:
             out[scene] = build_manifest(log)
     # The frames sensor reads keyframes_per_scene to launch one run over each scene's frames.
     metadata: dict[str, object] = {
         "scenes": len(out),
         "keyframes_per_scene": dg.MetadataValue.json({s: m["num_keyframes"] for s, m in out.items()}),
+        # the log file versions read: scene_log_sensor does not ingest a log again at its version
+        LOG_VERSIONS: dg.MetadataValue.json(versions),
     }
     if len(out) == 1:
         m = next(iter(out.values()))

@@ -133,6 +133,17 @@ def list_dir(directory: StoragePath) -> list[Entry]:
     return sorted(entries, key=lambda e: e.path.name)
 
 
+def file_version(path: StoragePath) -> str:
+    """What identifies one version of a file, as `list_dir` gives it (size plus mtime or ETag)."""
+    if not is_remote(path):
+        stat = os.stat(path)
+        return f"{stat.st_size}-{stat.st_mtime_ns}"
+    info = path.fs.info(path.path)
+    size = int(info.get("size") or 0)
+    tag = info.get("ETag") or info.get("etag") or info.get("md5") or info.get("LastModified") or info.get("mtime") or ""
+    return f"{size}-{str(tag).strip(chr(34))}"
+
+
 def exists_dir(directory: StoragePath) -> bool:
     """Whether a directory (or, on an object store, a non-empty prefix or bucket) exists."""
     if not is_remote(directory):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -16,11 +17,14 @@ NUSC_SCENE = SHARED_DATA / "nuscenes-scene0523"
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Under xdist, each worker (and the processes it starts) computes on one thread.
+    """Tests never write into the user's data root; under xdist, each worker (and the processes it
+    starts) computes on one thread.
 
     Two workers with torch's and OpenCV's default pools (one thread per core each) oversubscribe
     the cores: the training fixtures ran 3x slower beside another worker than alone.
     """
+    if not os.environ.get("CM3D_HOME"):  # `cm3d label` records its roots in $CM3D_HOME/resources.json
+        os.environ["CM3D_HOME"] = tempfile.mkdtemp(prefix="cm3d-test-home-")
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
     for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):

@@ -34,7 +34,7 @@ def _run(cmd: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
 
 
 def test_cm3d_label_prints_metrics_and_no_warnings(logs: Path, tmp_path: Path) -> None:
-    done = _run([sys.executable, "-m", "cm3d_pipeline.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
+    done = _run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
                  "--detector", "oracle", "--segmenter", "box"], tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     text = done.stdout + done.stderr
@@ -43,7 +43,7 @@ def test_cm3d_label_prints_metrics_and_no_warnings(logs: Path, tmp_path: Path) -
     assert noise == [], noise
     assert len(text.splitlines()) < 15
     assert "enabled: false" in (tmp_path / "dagster" / "dagster.yaml").read_text()  # telemetry off in a new home
-    bad = _run([sys.executable, "-m", "cm3d_pipeline.cli", "label", "--logs", str(logs), "--scenes", "nope"], tmp_path)
+    bad = _run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--scenes", "nope"], tmp_path)
     assert bad.returncode == 2 and "scenes ['nope'] have no log" in bad.stderr and len(bad.stderr.splitlines()) == 1
 
 
@@ -51,7 +51,7 @@ def test_dagster_asset_materialize_runs_the_manifest_and_every_per_frame_stage_o
     in_process = tmp_path / "in_process.yaml"  # docs/pipeline.md: one process per run instead of one per step
     in_process.write_text("execution:\n  config:\n    in_process: {}\n")
     dagster = [sys.executable, "-m", "dagster", "asset", "materialize", "-m", "cm3d_pipeline.definitions", "-c", str(in_process)]
-    registered = _run([sys.executable, "-m", "cm3d_pipeline.cli", "register", "--logs", str(logs)], tmp_path)
+    registered = _run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "register", "--logs", str(logs)], tmp_path)
     assert registered.returncode == 0, registered.stderr[-2000:]
     manifest = _run(dagster + ["--select", "scene_manifest", "--partition", "synth-0000"], tmp_path)
     assert manifest.returncode == 0, manifest.stderr[-3000:]
@@ -67,7 +67,7 @@ def test_dagster_asset_materialize_runs_the_manifest_and_every_per_frame_stage_o
 
 def test_cm3d_materialize_runs_a_mixed_selection_per_scene(logs: Path, tmp_path: Path, monkeypatch, capsys) -> None:
     """The selection Dagster's CLI refuses ("*fused_pseudo_labels" spans scene and scene x frame) runs in order."""
-    from cm3d_pipeline import cli
+    from cm3d_pipeline.commands import cli
 
     for key, value in _env(tmp_path).items():
         monkeypatch.setenv(key, value)
@@ -79,3 +79,29 @@ def test_cm3d_materialize_runs_a_mixed_selection_per_scene(logs: Path, tmp_path:
     assert "synth-0000: materialized scene_manifest" in out and "fused_pseudo_labels over 2 keyframes" in out
     assert "not run here (not per scene): fusion_calibration" in out
     assert LabelStore(tmp_path / "labels").frames("fused_pseudo_labels", "synth-0000") == ["000", "001"]
+
+
+def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp_path: Path) -> None:
+    """One instance, one label root: after `cm3d label --labels Y`, `dagster asset materialize` on the same
+    instance reads Y with no CM3D_* variable set, and a second root on that instance is refused in one line."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CM3D_")}
+    env.update(HOME=str(tmp_path / "home"), DAGSTER_HOME=str(tmp_path / "dagster"), PYTHONPATH=str(REPO))
+
+    def run(*cmd: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", *cmd], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+
+    labels = tmp_path / "my-labels"
+    done = run("cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(labels), "--detector", "oracle",
+               "--segmenter", "box", "--scenes", "synth-0000")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"now reads labels from {labels}" in done.stdout
+    in_process = tmp_path / "in_process.yaml"
+    in_process.write_text("execution:\n  config:\n    in_process: {}\n")
+    again = run("dagster", "asset", "materialize", "-m", "cm3d_pipeline.definitions", "-c", str(in_process),
+                "--select", "camera_masks", "--partition", "001|synth-0000")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert LabelStore(labels).find("camera_masks", "synth-0000", "001") is not None
+    assert not (tmp_path / "home" / ".cm3d" / "labels").exists()
+    other = run("cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "other"), "--detector", "oracle")
+    assert other.returncode == 2 and len(other.stderr.strip().splitlines()) == 1, other.stderr[-2000:]
+    assert str(labels) in other.stderr and str(tmp_path / "other") in other.stderr and "DAGSTER_HOME" in other.stderr

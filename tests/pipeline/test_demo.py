@@ -6,7 +6,7 @@ from pathlib import Path
 
 import dagster as dg
 
-from cm3d_pipeline.cli import main
+from cm3d_pipeline.commands.cli import main
 from cm3d_pipeline.labelstore import LabelStore
 
 
@@ -26,3 +26,16 @@ def test_demo_end_to_end_twice(tmp_path: Path, capsys, monkeypatch) -> None:
     instance = dg.DagsterInstance.from_config(str(out / "dagster"))
     assert len(instance.get_runs()) == 2 * (2 * 3 + 1)
     assert sorted(instance.get_dynamic_partitions("scene")) == ["synth-0000", "synth-0001"]
+    # The local runs left nothing for the daemon: a tick of each discovery sensor and of the relabel
+    # schedule of the demo's code location (CM3D_HOME=<out>, as the printed `dagster dev` line) requests nothing.
+    from cm3d_pipeline.orchestration import definitions as d
+
+    monkeypatch.setenv("CM3D_HOME", str(out))
+    defs = d.code_location()
+    resources = d.build_resources(log_dir=str(out / "logs"))
+    for name in ("scene_log_sensor", "scene_frames_sensor"):
+        result = defs.get_sensor_def(name)(dg.build_sensor_context(instance=instance, resources=resources))
+        assert not result.run_requests, (name, [r.partition_key or r.tags for r in result.run_requests])
+        assert not [r for r in result.dynamic_partitions_requests or [] if getattr(r, "partition_keys", None)], name
+    tick = defs.get_schedule_def("relabel_schedule").evaluate_tick(dg.build_schedule_context(instance=instance))
+    assert not tick.run_requests, tick.skip_message
