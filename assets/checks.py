@@ -23,19 +23,32 @@ import numpy as np
 
 from assets.partitions import FRAMES, SCENES
 from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
+from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.labeling import checks
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.scenes import frame_index
 from resources.label_store import split_partition_key
+from resources.labeling import LabelingSettings
 from resources.sensor_logs import SensorLogStore
 from resources.training import LabelStoreRoot
 
 MAX_RANGE_M = 150.0  # every importer's LiDAR range is below this (nuScenes 70-100 m, AV2 ~200 m labelled to 150 m)
 MAX_GRADE = 0.05  # ground height may change by 5 % of the distance from the ego (hills; AV2's city frame)
 SIZE_FACTOR = 3.0
-MAP_FLOOR = float(os.environ.get("CM3D_SCENE_MAP_FLOOR", "0.05"))
+MAP_FLOOR_ENV = "CM3D_SCENE_MAP_FLOOR"
+DEFAULT_MAP_FLOOR = 0.05
+
+
+def map_floor() -> float:
+    """The per-scene pseudo-label mAP floor: $CM3D_SCENE_MAP_FLOOR when set, read when the check runs."""
+    text = os.environ.get(MAP_FLOOR_ENV, "").strip()
+    try:
+        return float(text) if text else DEFAULT_MAP_FLOOR
+    except ValueError as exc:
+        raise Cm3dError(f"${MAP_FLOOR_ENV}={text!r} is not a number") from exc
+
 
 FrameCheck = Callable[[Any, dict[str, Any]], list[checks.Problem]]
 
@@ -76,8 +89,10 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
         name=f"{asset}_checks", can_subset=True,
         specs=[dg.AssetCheckSpec(name, asset=asset, partitions_def=FRAMES, blocking=r.blocking, description=r.description)
                for name, r in specs.items()])
-    def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot):
+    def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot,
+              labeling: LabelingSettings):
         store: LabelStore = label_store.store
+        priors = load_shape_priors(labeling.config().lift.shape_priors)  # the table the lifting stage used
         chosen = {k.name: specs[k.name] for k in context.selected_asset_check_keys}
         cache: dict = {}
         failed: dict[str, list[str]] = {name: [] for name in chosen}
@@ -86,7 +101,7 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
             scene, frame = split_partition_key(key)
             if store.find(asset, scene, frame) is None:
                 continue  # a frame the scene does not have (ranges skip those)
-            extra: dict[str, Any] = {"store": store, "scene": scene, "frame": frame}
+            extra: dict[str, Any] = {"store": store, "scene": scene, "frame": frame, "priors": priors}
             if any(r.needs_ego for r in chosen.values()):
                 extra["ego"] = _ego_xyz(store, sensor_logs, scene, frame_index(frame or ""), cache)
             value = store.read(asset, scene, frame)
@@ -119,14 +134,14 @@ def _corrupt_boxes(classes: tuple[str, ...] = CLASSES) -> FrameCheck:
 
 
 def _implausible_boxes(*, priors: bool, classes: tuple[str, ...] = CLASSES) -> FrameCheck:
-    """Boxes beyond the sensor range, under or far above the ground, or far from the class's size prior."""
-    table = load_shape_priors("llm") if priors else None
+    """Boxes beyond the sensor range, under or far above the ground, or far from the class's size prior
+    (the configured `lift.shape_priors` table)."""
     corrupt = _corrupt_boxes(classes)
 
     def rule(value: Any, extra: dict[str, Any]) -> list[checks.Problem]:
         ego = extra["ego"]
         found = checks.check_boxes(value, ego_xyz=ego, max_range_m=MAX_RANGE_M, ground_z=float(ego[2]), max_grade=MAX_GRADE,
-                                   priors=table, size_factor=SIZE_FACTOR, classes=classes)
+                                   priors=extra["priors"] if priors else None, size_factor=SIZE_FACTOR, classes=classes)
         already = {(p.row, p.field) for p in corrupt(value, extra)}
         return [p for p in found if (p.row, p.field) not in already]
 
@@ -167,10 +182,11 @@ FRAME_CHECKS = [
 
 
 @dg.asset_check(asset="pseudo_label_eval", partitions_def=SCENES, blocking=False,
-                description=f"pseudo-label mAP of the scene is at least {MAP_FLOOR} ($CM3D_SCENE_MAP_FLOOR) where it has ground truth")
+                description=f"pseudo-label mAP of the scene is at least ${MAP_FLOOR_ENV} (default {DEFAULT_MAP_FLOOR}) where it has ground truth")
 def pseudo_label_map_floor(context: dg.AssetCheckExecutionContext, label_store: LabelStoreRoot) -> dg.AssetCheckResult:
     """Warn (non-blocking) when a scene's pseudo-labels score below the floor."""
     store = label_store.store
+    floor = map_floor()
     low, scores = [], {}
     for scene in context.partition_keys:
         if store.find("pseudo_label_eval", scene) is None:
@@ -178,11 +194,11 @@ def pseudo_label_map_floor(context: dg.AssetCheckExecutionContext, label_store: 
         result = store.read("pseudo_label_eval", scene)
         if result.get("evaluated"):
             scores[scene] = float(result["mAP"])
-            if scores[scene] < MAP_FLOOR:
+            if scores[scene] < floor:
                 low.append(f"{scene} mAP {scores[scene]:.3f}")
     return dg.AssetCheckResult(
         passed=not low, severity=dg.AssetCheckSeverity.WARN,
-        description=(f"below the floor {MAP_FLOOR}: " + ", ".join(low)) if low else f"{len(scores)} scenes at or above {MAP_FLOOR}",
+        description=(f"below the floor {floor}: " + ", ".join(low)) if low else f"{len(scores)} scenes at or above {floor}",
         metadata={"mAP": dg.MetadataValue.json(scores)})
 
 

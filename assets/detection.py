@@ -20,6 +20,7 @@ from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
 from cm3d_pipeline.labeling.overlay import counts, markdown_image, overlay_camera, overlay_image, png_bytes, thumbnail
 from cm3d_pipeline.labeling.segmenters import segment_frame_detections
 from cm3d_pipeline.scenes import frame_key
+from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
 from resources.sensor_logs import SensorLogStore
 from resources.training import LabelStoreRoot
@@ -54,10 +55,11 @@ def _overlay_metadata(label_store: LabelStoreRoot, asset: str, scene: str, index
 @frame_asset("labeling_2d", code_version="1", pool=GPU_POOL, op_tags=GPU_OP_TAGS)
 def camera_detections(
     context: dg.AssetExecutionContext, sensor_logs: SensorLogStore, detector: Detector2D, label_store: LabelStoreRoot,
-    scene_manifest: dict[str, dict],
+    labeling: LabelingSettings, scene_manifest: dict[str, dict],
 ) -> dg.Output:
-    """2D boxes of every camera of each keyframe (DETECTION_SCHEMA), stored-image pixels."""
-    model = detector.get()
+    """2D boxes of every camera of each keyframe (DETECTION_SCHEMA), stored-image pixels; a prompted
+    detector gets the synonym table or the class names, as the labeling setting `synonym_prompts` says."""
+    model = detector.get(synonym_prompts=labeling.config().synonym_prompts)
     out = FrameValues(context, "camera_detections")
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
@@ -75,7 +77,7 @@ def camera_detections(
                                               with_masks=False, title=f"{model.name} boxes"))
                 context.add_asset_metadata(meta, partition_key=key)
                 out.values[key] = table
-    return versioned_output(context, out.result(), stage_settings("camera_detections", {"detector": detector}))
+    return versioned_output(context, out.result(), stage_settings("camera_detections", {"detector": detector, "labeling": labeling}))
 
 
 @frame_asset("labeling_2d", code_version="2", pool=GPU_POOL, op_tags=GPU_OP_TAGS, camera_detections=dg.AssetIn())

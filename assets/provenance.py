@@ -35,11 +35,15 @@ def _prompts_identity(detector: Detector2D) -> str:
     return hashlib.sha256(data).hexdigest()[:16]
 
 
-def detector_identity(detector: Detector2D) -> dict[str, Any]:
-    """The 2D detector's backend, thresholds, weights identity and prompts: what its boxes depend on."""
+def detector_identity(detector: Detector2D, synonym_prompts: bool = True) -> dict[str, Any]:
+    """The 2D detector's backend, thresholds, weights identity and prompts: what its boxes depend on.
+
+    `synonym_prompts` is the labeling setting the stage passes to the detector.
+    """
     fields = {k: v for k, v in detector.model_dump().items() if k not in _RUNTIME_ONLY}
     fields["weights"] = path_identity(detector.weights)
-    if detector.backend in ("grounding-dino", "owlv2") and detector.synonym_prompts:
+    fields["synonym_prompts"] = synonym_prompts
+    if detector.uses_prompts and synonym_prompts:
         fields["prompts"] = _prompts_identity(detector)
     return fields
 
@@ -65,11 +69,12 @@ def stage_settings(asset: str, resources: dict[str, Any]) -> dict[str, Any]:
     as the stage uses; missing ones are their defaults.
     """
     if asset == "camera_detections":
-        return {"detector": detector_identity(resources.get("detector") or Detector2D())}
+        labeling: LabelingSettings = resources.get("labeling") or LabelingSettings()
+        return {"detector": detector_identity(resources.get("detector") or Detector2D(), labeling.config().synonym_prompts)}
     if asset == "camera_masks":
         return {"segmenter": segmenter_identity(resources.get("segmenter") or Segmenter())}
     if asset in SECTIONS:
-        labeling: LabelingSettings = resources.get("labeling") or LabelingSettings()
+        labeling = resources.get("labeling") or LabelingSettings()
         config = labeling.config().to_dict()
         settings: dict[str, Any] = {name: config[name] for name in SECTIONS[asset]}
         if asset == "bev_boxes" and config["bev"]["backend"] == "sam":  # SAM3D: the model's weights too

@@ -5,13 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import dagster as dg
+import numpy as np
 import pytest
 
 from assets.detection import camera_detections, camera_masks
 from assets.partitions import register_scene_partitions, scene_frame_range_tags
 from assets.scenes import scene_manifest
 from cm3d_pipeline.labelstore import LabelStore
-from resources import LabelStoreIOManager, LabelStoreRoot, SensorLogStore
+from cm3d_pipeline.labeling.detectors.base import Detections, DetectorBackend
+from cm3d_pipeline.labeling.detectors.prompts import class_name_prompts, load_prompt_table
+from resources import LabelStoreIOManager, LabelStoreRoot, SensorLogStore, models
+from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
 
 SCENE = "scene-0061"
@@ -27,7 +31,8 @@ def _materialize(logs: Path, labels: Path, detector: Detector2D, segmenter: Segm
     with dg.instance_for_test() as instance:
         register_scene_partitions(instance, {SCENE: 1})
         resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
-                     "label_store": LabelStoreRoot(root=str(labels)), "detector": detector, "segmenter": segmenter}
+                     "label_store": LabelStoreRoot(root=str(labels)), "detector": detector, "segmenter": segmenter,
+                     "labeling": LabelingSettings()}
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key=SCENE)
         result = dg.materialize([scene_manifest, camera_detections, camera_masks], selection=[camera_detections, camera_masks],
                                 instance=instance, resources=resources, tags=scene_frame_range_tags(SCENE, 1))
@@ -80,7 +85,7 @@ def test_oracle_on_a_synthetic_scene_covers_every_frame_and_camera(tmp_path: Pat
         resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
                      "label_store": LabelStoreRoot(root=str(labels)),
                      "detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_seed=1),
-                     "segmenter": Segmenter(grabcut_crop_px=64)}
+                     "segmenter": Segmenter(grabcut_crop_px=64), "labeling": LabelingSettings()}
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-0001")
         result = dg.materialize([scene_manifest, camera_detections, camera_masks], selection=[camera_detections, camera_masks],
                                 instance=instance, resources=resources, tags=scene_frame_range_tags("synth-0001", 2))
@@ -96,3 +101,41 @@ def test_oracle_on_a_synthetic_scene_covers_every_frame_and_camera(tmp_path: Pat
         assert meta["boxes"].value == dets.num_rows and meta["oracle"].value
         assert Path(meta["overlay_path"].value).is_file() and (("overlay" in meta) == (frame == "000"))
         assert per_partition[("camera_masks", f"{frame}|synth-0001")]["oracle"].value
+
+
+class _PromptRecorder(DetectorBackend):
+    """A prompted backend that finds nothing and remembers the prompt table it was built with."""
+
+    name = "recorder"
+
+    def __init__(self, prompts: object) -> None:
+        self.prompts = prompts
+
+    def detect(self, views: list) -> list[Detections]:
+        return [Detections(np.zeros((0, 4)), (), np.zeros(0)) for _ in views]
+
+
+def test_the_labeling_setting_synonym_prompts_decides_the_prompts_a_prompted_detector_gets(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One owner: `cm3d label --set '{"synonym_prompts": false}'` (the labeling resource) reaches the detector."""
+    from cm3d_pipeline.synth import SynthConfig
+    from cm3d_pipeline.synth.generate import generate_scene
+
+    built: list = []
+    monkeypatch.setitem(models.DETECTOR_BUILDERS, "owlv2", lambda r, prompts: built.append(prompts) or _PromptRecorder(prompts))
+    logs = tmp_path / "logs"
+    generate_scene(logs / "synth-0001.mcap", SynthConfig().with_overrides(num_keyframes=1, image_width=160, image_height=90),
+                   seed=1, name="synth-0001")
+    for synonyms in (True, False):
+        labels = tmp_path / f"labels-{synonyms}"
+        with dg.instance_for_test() as instance:
+            register_scene_partitions(instance, {"synth-0001": 1})
+            resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+                         "label_store": LabelStoreRoot(root=str(labels)), "detector": Detector2D(backend="owlv2", weights="unused"),
+                         "labeling": LabelingSettings.from_overrides({"synonym_prompts": synonyms})}
+            dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-0001")
+            result = dg.materialize([scene_manifest, camera_detections], selection=[camera_detections], instance=instance,
+                                    resources=resources, tags=scene_frame_range_tags("synth-0001", 1))
+            assert result.success
+    assert [len(p.phrases) for p in built] == [len(load_prompt_table().phrases), len(class_name_prompts().phrases)]
+    assert built[0].phrases != built[1].phrases

@@ -11,10 +11,11 @@ import pyarrow.compute as pc
 
 from assets.checks import ASSET_CHECKS, FRAME_CHECKS
 from assets.partitions import scene_frame_range_tags
-from cm3d_pipeline import definitions as d
+from cm3d_pipeline.orchestration import definitions as d
 from cm3d_pipeline.labelstore import LabelStore
-from cm3d_pipeline.local_runs import run_scenes
+from cm3d_pipeline.orchestration.local_runs import run_scenes
 from cm3d_pipeline.synth import SynthConfig, generate_scene
+from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
 
 MODELS = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backend="box")}
@@ -29,7 +30,7 @@ def test_every_per_frame_labeling_asset_has_a_check() -> None:
     assert checked == {a.key.path[-1] for a in d.FRAME_ASSETS}
     blocking = {key.asset_key.path[-1] for c in FRAME_CHECKS for key in c.check_keys if c.get_spec_for_check_key(key).blocking}
     assert blocking == {"fused_pseudo_labels", "ground_truth_boxes"}
-    assert set(d.defs.resolve_asset_graph().asset_check_keys) >= {k for c in ASSET_CHECKS for k in c.check_keys}
+    assert set(d.code_location().resolve_asset_graph().asset_check_keys) >= {k for c in ASSET_CHECKS for k in c.check_keys}
 
 
 def test_checks_pass_on_fresh_labels_and_fail_on_corrupted_ones(tmp_path: Path) -> None:
@@ -75,3 +76,15 @@ def test_checks_pass_on_fresh_labels_and_fail_on_corrupted_ones(tmp_path: Path) 
         assert after["fused_pseudo_labels_valid"].severity == dg.AssetCheckSeverity.ERROR
         assert after["fused_pseudo_labels_plausible"].severity == dg.AssetCheckSeverity.WARN
         assert "frame 0" in after["nms_cuboids_valid"].description
+        # the size rule reads the configured prior table: a 22 m truck is within 3x of the llm
+        # prior (8.0 m) but not of the dataset mean (6.89 m)
+        frame0 = store.read("fused_pseudo_labels", "synth-0000", "000")
+        lengths, kinds = frame0.column("length").to_numpy().copy(), frame0.column("class").to_pylist()
+        lengths[0], kinds[0] = 22.0, "truck"
+        frame0 = frame0.set_column(frame0.schema.get_field_index("length"), "length", pa.array(lengths))
+        store.write("fused_pseudo_labels", frame0.set_column(frame0.schema.get_field_index("class"), "class", pa.array(kinds)),
+                    "synth-0000", "000")
+        assert "frame 0" not in run_checks()["fused_pseudo_labels_plausible"].description
+        resources["labeling"] = LabelingSettings.from_overrides({"lift.shape_priors": "dataset_mean"})
+        odd = run_checks()["fused_pseudo_labels_plausible"].description
+        assert "synth-0000 frame 0: 1 problem: box 0 (truck) length 22" in odd, odd
