@@ -10,7 +10,7 @@ import pyarrow.compute as pc
 from assets._frames import scene_boxes, scene_failures
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
-from cm3d_pipeline.ablation import collect_table, markdown_table
+from cm3d_pipeline.evaluation.ablation_table import collect_table, markdown_table
 from cm3d_pipeline.boxes import classified
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, pr_curve_png, samples_from_manifest

@@ -55,7 +55,7 @@ def measure(num_frames: int, keyframes: int, width: int, height: int, seed: int,
     """
     import dagster as dg
 
-    from cm3d_pipeline.local_runs import run_scenes
+    from cm3d_pipeline.orchestration.local_runs import run_scenes
     from cm3d_pipeline.synth import SynthConfig, generate_scene
     from resources.models import Detector2D, Segmenter
 

@@ -21,7 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_results  # noqa: E402
 
-from cm3d_pipeline.quiet import quiet_dagster  # noqa: E402
+from cm3d_pipeline.orchestration.quiet import quiet_dagster  # noqa: E402
 
 quiet_dagster()
 import dagster as dg  # noqa: E402
@@ -30,7 +30,7 @@ from dagster._core.definitions.data_version import get_input_data_version_tag  #
 from assets.partitions import frame_partition_key, register_scene_partitions  # noqa: E402
 from assets.provenance import PROVENANCE_TAG, stage_provenance  # noqa: E402
 from assets.staleness import stale_scenes  # noqa: E402
-from cm3d_pipeline import definitions as d  # noqa: E402
+from cm3d_pipeline.orchestration import definitions as d  # noqa: E402
 
 
 def fill(instance: dg.DagsterInstance, scenes: list[str], frames: int, resources: dict) -> None:

@@ -36,8 +36,7 @@ from cm3d_pipeline.training.losses import centerpoint_loss  # noqa: E402
 from cm3d_pipeline.training.model import build_centerpoint, count_parameters  # noqa: E402
 from cm3d_pipeline.training.pillars import Pillarizer  # noqa: E402
 from cm3d_pipeline.training.training_set import build_training_set  # noqa: E402
-from tests.training._data import store_ground_truth  # noqa: E402
-from tests.training.test_pillars_losses import _reference_groups  # noqa: E402
+from tests.training._data import reference_pillar_groups, store_ground_truth  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -112,7 +111,7 @@ def bench_reference(root: Path) -> dict:
     pts, index = torch.from_numpy(points), torch.zeros(len(points), dtype=torch.int64)
     ours = _timed(lambda: Pillarizer(config.grid).train()(pts, index, 1), torch.device("cpu"), 3)
     start = time.perf_counter()
-    _reference_groups(points, np.zeros(len(points), np.int64), config.grid)
+    reference_pillar_groups(points, np.zeros(len(points), np.int64), config.grid)
     plain = time.perf_counter() - start
     return {"points": int(len(points)), "pillarize_ms": 1000 * ours, "plain_python_grouping_ms": 1000 * plain,
             "speedup": plain / ours}

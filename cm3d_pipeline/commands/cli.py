@@ -14,18 +14,18 @@ import sys
 from typing import Any, Callable
 
 from cm3d_pipeline.errors import Cm3dError
-from cm3d_pipeline.quiet import quiet_dagster
+from cm3d_pipeline.orchestration.quiet import quiet_dagster
 
 Command = tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Any], str]
 
 
 def _commands() -> dict[str, Command]:
-    from cm3d_pipeline import ablation, demo, label, materialize, register, study
-    from cm3d_pipeline.evaluation import command as eval_command
-    from cm3d_pipeline.exports import command as export_command
-    from cm3d_pipeline.importers import command as import_command
-    from cm3d_pipeline.synth import command as synth_command
-    from cm3d_pipeline.training import command as training_command
+    from cm3d_pipeline.commands import ablation, demo, label, materialize, register, study
+    from cm3d_pipeline.commands import evaluate as eval_command
+    from cm3d_pipeline.commands import export as export_command
+    from cm3d_pipeline.commands import import_logs as import_command
+    from cm3d_pipeline.commands import synth as synth_command
+    from cm3d_pipeline.commands import train as training_command
 
     def module(m: Any, help_text: str) -> Command:
         return (m.add_arguments, m.run, help_text)

@@ -21,7 +21,8 @@ from pathlib import Path
 
 from cm3d_pipeline import paths
 from cm3d_pipeline.failures import FrameFailure
-from cm3d_pipeline.quiet import prepare_instance_home
+from cm3d_pipeline.labeling.backends import DEFAULT_SEGMENTER, SEGMENTERS, WEIGHTED_SEGMENTERS
+from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 
 logger = logging.getLogger(__name__)
 
@@ -32,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=2, help="number of synthetic scenes (default 2)")
     parser.add_argument("--keyframes", type=int, default=None, help="keyframes per scene (default: the generator's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world (default 0)")
-    parser.add_argument("--segmenter", choices=("grabcut", "box"), default="grabcut",
+    parser.add_argument("--segmenter", choices=[s for s in SEGMENTERS if s not in WEIGHTED_SEGMENTERS], default=DEFAULT_SEGMENTER,
                         help="box-prompted segmenter (default grabcut; box is faster and coarser)")
 
 
@@ -45,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
     import dagster as dg
 
     from cm3d_pipeline.labelstore import LabelStore
-    from cm3d_pipeline.local_runs import run_scenes
+    from cm3d_pipeline.orchestration.local_runs import run_scenes
     from cm3d_pipeline.synth import SynthConfig, generate_scenes
-    from resources.models import Detector2D, Segmenter
+    from resources.models import ORACLE_ERRORS, Detector2D, Segmenter
     from resources.settings_file import save_resource_settings
 
     if args.scenes < 1:
@@ -64,9 +65,8 @@ def run(args: argparse.Namespace) -> int:
     logs = generate_scenes(log_dir, args.scenes, seed=args.seed, config=config)
     print(f"generated {len(logs)} synthetic scenes in {time.perf_counter() - start:.1f} s -> {log_dir}")
 
-    # ORACLE detections: ground truth projected with 5 % box noise, 10 % misses, a few false positives.
-    models = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
-                                     oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
+    # ORACLE detections: ground truth projected with noise, misses and a few false positives.
+    models = {"detector": Detector2D(backend="oracle", **ORACLE_ERRORS),
               "segmenter": Segmenter(backend=args.segmenter, grabcut_crop_px=128)}
     save_resource_settings(out, detector=models["detector"], segmenter=models["segmenter"])  # for `CM3D_HOME=out dagster dev`
     start = time.perf_counter()

@@ -11,15 +11,15 @@ scene's other keyframes are labeled. The exit code is then 1.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections import Counter
 
-from cm3d_pipeline import paths
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.commands.overrides import add_set_argument, parse_overrides
 from cm3d_pipeline.failures import FrameFailure
+from cm3d_pipeline.labeling.backends import DEFAULT_DETECTOR, DEFAULT_SEGMENTER, DETECTORS, SEGMENTERS
 from cm3d_pipeline.storage import as_path, exists_dir, is_remote
 
 
@@ -27,25 +27,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs", required=True, help="folder or URL prefix (s3://bucket/logs) of <scene>.mcap logs")
     parser.add_argument("--labels", default=None, help="label store: a folder or URL prefix (default: $CM3D_HOME/labels)")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log in --logs)")
-    parser.add_argument("--detector", choices=("coco-ssd+yolov4-tiny", "coco-ssd", "yolov4-tiny", "grounding-dino", "owlv2", "oracle"),
-                        default="coco-ssd+yolov4-tiny",
-                        help="2D detector (default coco-ssd+yolov4-tiny, offline: both packaged COCO detectors pooled; "
+    parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR,
+                        help=f"2D detector (default {DEFAULT_DETECTOR}, offline: both packaged COCO detectors pooled; "
                              "oracle = projected ground truth, synthetic data only)")
     parser.add_argument("--detector-weights", default="", help="model directory of grounding-dino / owlv2")
-    parser.add_argument("--segmenter", choices=("grabcut", "sam", "box"), default="grabcut", help="segmenter (default grabcut)")
+    parser.add_argument("--segmenter", choices=SEGMENTERS, default=DEFAULT_SEGMENTER, help=f"segmenter (default {DEFAULT_SEGMENTER})")
     parser.add_argument("--segmenter-weights", default="", help="model directory of sam")
     parser.add_argument("--device", default="auto", help="device of the 2D models (auto, cpu, cuda)")
-    parser.add_argument("--set", dest="overrides", default="{}",
-                        help='labeling settings as a JSON object of dotted overrides, e.g. \'{"nms.enabled": false}\'')
+    add_set_argument(parser, "nms.enabled=false")
 
 
 def run(args: argparse.Namespace) -> int:
     import dagster as dg
 
     from cm3d_pipeline.labelstore import LabelStore
-    from cm3d_pipeline.local_runs import run_scenes
-    from cm3d_pipeline.quiet import instance_home
+    from cm3d_pipeline.orchestration.local_runs import run_scenes
+    from cm3d_pipeline.orchestration.quiet import instance_home
+    from cm3d_pipeline.orchestration.roots import choose_roots
     from cm3d_pipeline.scenes import select_scenes
+    from resources.labeling import LabelingSettings
     from resources.models import Detector2D, Segmenter
 
     log_dir = as_path(args.logs)
@@ -55,15 +55,8 @@ def run(args: argparse.Namespace) -> int:
     found, scenes = select_scenes(log_dir, args.scenes)
     if not found:
         raise Cm3dError(f"--logs {log_dir} holds no <scene>.mcap logs")
-    try:
-        overrides = json.loads(args.overrides)
-    except ValueError as exc:
-        raise Cm3dError(f"--set is not a JSON object: {exc}") from exc
-    from resources.labeling import LabelingSettings
-
-    labeling = LabelingSettings.from_overrides(overrides)
+    labeling = LabelingSettings.from_overrides(parse_overrides(args.overrides))
     labeling.build()  # a bad field fails here, naming it, before any run
-    label_dir = paths.label_dir(args.labels)
     home, defaulted = instance_home()  # created when missing, telemetry off when new
     if defaulted:
         print(f"DAGSTER_HOME is not set: using {home}")
@@ -72,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
               "labeling": labeling}
     start = time.perf_counter()
     with dg.DagsterInstance.get() as instance:  # disposed before the summary: no storage work left at exit
+        label_dir = choose_roots(instance, log_dir, args.labels)  # the root the code location reads, or a one-line refusal
         results = run_scenes(instance, log_dir, label_dir, scenes, resources=models,
                              log_level="DEBUG" if args.verbose else "WARNING", keep_going=True)
         instance_root = instance.root_directory

@@ -26,12 +26,12 @@ def run(args: argparse.Namespace) -> int:
 
     from assets.checks import ASSET_CHECKS
     from assets.partitions import FRAMES, SCENES, register_scene_partitions, scene_frame_range_tags
-    from cm3d_pipeline import definitions as d
-    from cm3d_pipeline.quiet import instance_home
+    from cm3d_pipeline.orchestration import definitions as d
+    from cm3d_pipeline.orchestration.quiet import instance_home
     from cm3d_pipeline.scenes import select_scenes
     from cm3d_pipeline.sensors.reader import SceneLog
 
-    graph = d.defs.resolve_asset_graph()
+    graph = d.code_location().resolve_asset_graph()
     try:
         keys = dg.AssetSelection.from_string(args.select).resolve(graph)
     except Exception as exc:  # Dagster raises several types for parse errors and unknown keys

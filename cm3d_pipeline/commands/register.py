@@ -10,7 +10,7 @@ import argparse
 import os
 
 from cm3d_pipeline import paths
-from cm3d_pipeline.quiet import prepare_instance_home
+from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -23,7 +23,7 @@ from typing import Any
 
 from cm3d_pipeline.atomic import atomic_write, atomic_write_json, atomic_write_text
 from cm3d_pipeline.errors import Cm3dError
-from cm3d_pipeline.quiet import prepare_instance_home
+from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 
 logger = logging.getLogger(__name__)
 
@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="study folder (logs, labels, Dagster instance, results)")
     p.add_argument("--preset", default="ci", choices=preset_names(),
                    help="ci (<= 15 min on 2 CPU cores, default), full (about an hour), smoke (the tests' one-minute run)")
-    p.add_argument("--budgets", default="5,10,20,100", help="label budgets in percent of the train frames (default 5,10,20,100)")
+    p.add_argument("--budgets", help="label budgets in percent of the train frames, comma-separated "
+                                     "(default 5,10,20,100: training.split.DEFAULT_BUDGETS_PCT)")
     p.add_argument("--rounds", type=int, default=1, help="self-training rounds (default 1; 0 = none)")
     p.add_argument("--seed", type=int, default=0, help="seeds the world, the split, the sampling and the training (default 0)")
     p.add_argument("--resume", action="store_true",
@@ -58,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    budgets = [float(b) for b in args.budgets.split(",") if b.strip()]
+    budgets = [float(b) for b in args.budgets.split(",") if b.strip()] if args.budgets else None
     if args.rounds < 0:
         raise Cm3dError(f"--rounds must be >= 0, got {args.rounds}")
     doc = run_label_efficiency(args.out, preset=args.preset, budgets=budgets, rounds=args.rounds, seed=args.seed,
@@ -97,15 +98,15 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
 
     from assets.training import build_training_graph
     from cm3d_pipeline.labelstore import LabelStore
-    from cm3d_pipeline.local_runs import StageRunResult, run_scenes, run_training_chain
+    from cm3d_pipeline.orchestration.local_runs import StageRunResult, run_scenes, run_training_chain
     from cm3d_pipeline.synth import SynthConfig, generate_scenes
     from cm3d_pipeline.training.report import label_efficiency_png
-    from cm3d_pipeline.training.split import budget_name
-    from resources.models import Detector2D, Segmenter
+    from cm3d_pipeline.training.split import DEFAULT_BUDGETS_PCT, budget_name
+    from resources.models import ORACLE_ERRORS, Detector2D, Segmenter
     from resources.training import DetectorTraining
 
     p = load_preset(preset)
-    budgets = budgets or [5.0, 10.0, 20.0, 100.0]
+    budgets = budgets or list(DEFAULT_BUDGETS_PCT)
     started = time.perf_counter()
     out = Path(out_dir).expanduser().resolve()
     log_dir, label_dir, home = out / "logs", out / "labels", out / "dagster"
@@ -138,8 +139,7 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
 
     instance = dg.DagsterInstance.from_config(str(home))
     if "labeling" not in state["completed"]:
-        labeling = {"detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_miss_rate=0.1,
-                                           oracle_false_positives_per_image=0.2, oracle_min_lidar_points=5),
+        labeling = {"detector": Detector2D(backend="oracle", **ORACLE_ERRORS),
                     "segmenter": Segmenter(backend=p["segmenter"], grabcut_crop_px=128)}
         t = time.perf_counter()
         run_scenes(instance, log_dir, label_dir, resources=labeling, log_level="WARNING")

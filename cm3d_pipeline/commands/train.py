@@ -2,7 +2,7 @@
 
 `cm3d train` learns a per-frame box asset of the label store (pseudo-labels or ground truth) on
 the logs' LiDAR and writes RUN_DIR/checkpoint.pt and RUN_DIR/train.json; `--nproc N` runs it
-under torchrun with N processes. `cm3d predict` runs a checkpoint over every keyframe of the
+under torchrun with N processes (training.distributed.train_under_torchrun). `cm3d predict` runs a checkpoint over every keyframe of the
 chosen scenes and writes nuScenes results JSON with the sample tokens `cm3d export` uses.
 """
 
@@ -12,10 +12,11 @@ import argparse
 import json
 import logging
 import os
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any, TextIO
+
+from cm3d_pipeline.commands.overrides import add_set_argument, parse_overrides
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +51,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="read points from the logs (the preset's sweeps, default) or the stored lidar_sweeps asset")
     parser.add_argument("--copy-paste", choices=("auto", "on", "off"), default="auto",
                         help="copy-paste augmentation; auto (default) is on when every target box is ground truth")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
-                        help="override any config field, e.g. --set augment.rotate_rad=0 (repeatable)")
+    add_set_argument(parser, "augment.rotate_rad=0")
     parser.add_argument("--init", metavar="CKPT", help="initialise from this checkpoint (e.g. a pre-trained detector)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     parser.add_argument("--nproc", type=int, default=1, help="processes (GPUs) to train with, via torchrun (default 1)")
@@ -60,34 +60,27 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def training_config(args: argparse.Namespace) -> Any:
     """The TrainingConfig the `cm3d train` arguments describe (copy-paste still 'auto')."""
-    from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
+    from cm3d_pipeline.training.config import TrainingConfig
 
     config = _config_file(args.config) if args.config else TrainingConfig.preset_config(args.preset)
     overrides: dict[str, Any] = {
         "optim.epochs": args.epochs, "optim.batch_size": args.batch_size, "optim.lr_max": args.lr,
         "optim.seed": args.seed, "optim.num_workers": args.workers, "data.points_source": args.points,
     }
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise TrainingConfigError(item, None, "--set needs FIELD=JSON, e.g. optim.epochs=5")
-        try:
-            overrides[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key.strip()] = value
+    overrides.update(parse_overrides(args.overrides))
     if args.copy_paste != "auto":
         overrides["augment.copy_paste"] = args.copy_paste == "on"
-    return config.with_overrides(**overrides)
+    return config.with_overrides(**{k: v for k, v in overrides.items() if v is not None})  # None: the option was not given
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """Train (or re-launch under torchrun with --nproc > 1); returns the exit code."""
-    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
-        return _launch_torchrun(args.nproc)
-    from cm3d_pipeline.training.trainer import train_detector
+    """Train in this process, or with --nproc > 1 under torchrun (training.distributed); returns the exit code."""
+    from cm3d_pipeline.training.distributed import train_under_torchrun
+    from cm3d_pipeline.training.trainer import CHECKPOINT_NAME, SUMMARY_NAME, train_detector
     from cm3d_pipeline.training.training_set import build_training_set
 
-    if int(os.environ.get("RANK", "0")) > 0:
+    rank = int(os.environ.get("RANK", "0"))
+    if rank > 0:
         logging.getLogger().setLevel(logging.WARNING)
     config = training_config(args)
     frames = _frames_file(args.frames) if args.frames else None
@@ -97,17 +90,25 @@ def run_train(args: argparse.Namespace) -> int:
     logger.info("copy-paste augmentation %s (%s)", "on" if config.augment.copy_paste else "off",
                 "every target box is ground truth" if data.stats.ground_truth_only and args.copy_paste == "auto"
                 else f"--copy-paste {args.copy_paste}")
-    result = train_detector(config, data, args.out, init=args.init, device=args.device, restart=args.restart)
-    if int(os.environ.get("RANK", "0")) == 0:
-        last = result.history[-1] if result.history else {}
-        print(f"trained {config.preset} on {len(data.frames)} frames of {args.targets}: {len(result.history)} epochs, "
-              f"final loss {last.get('loss', float('nan')):.4f}, {result.seconds:.1f} s")
-        print(f"checkpoint: {result.checkpoint}")
-        print(f"summary:    {result.summary}")
+    out = Path(args.out)
+    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
+        train_under_torchrun(config, data.frames, log_dir=args.logs, label_root=args.labels, targets=args.targets, run_dir=out,
+                             init=args.init, device=args.device, nproc=args.nproc, restart=args.restart, capture_output=False)
+        summary = json.loads((out / SUMMARY_NAME).read_text())
+        epochs, seconds = summary["epochs"], float(summary["seconds"])
+        checkpoint, summary_path = out / CHECKPOINT_NAME, out / SUMMARY_NAME
+    else:
+        result = train_detector(config, data, out, init=args.init, device=args.device, restart=args.restart)
+        epochs, seconds, checkpoint, summary_path = result.history, result.seconds, result.checkpoint, result.summary
+    if rank == 0:
+        last = epochs[-1] if epochs else {}
+        print(f"trained {config.preset} on {len(data.frames)} frames of {args.targets}: {len(epochs)} epochs, "
+              f"final loss {last.get('loss', float('nan')):.4f}, {seconds:.1f} s")
+        print(f"checkpoint: {checkpoint}")
+        print(f"summary:    {summary_path}")
     return 0
 
 
-ARGV_ENV = "CM3D_TORCHRUN_ARGV"
 
 
 def _config_file(path: str) -> Any:
@@ -137,19 +138,6 @@ def _frames_file(path: str) -> list[Any]:
     if not isinstance(doc, dict) or not all(isinstance(v, list) and all(isinstance(i, int) for i in v) for v in doc.values()):
         raise TrainingDataError(f'--frames {path}: expected {{"scene": [keyframe indices, ...]}}')
     return [FrameRef(scene, i) for scene, indices in doc.items() for i in indices]
-
-
-def _launch_torchrun(nproc: int) -> int:
-    """Run this same `cm3d train` command under torchrun with `nproc` processes.
-
-    The arguments travel in an environment variable: torchrun's own parser would take options
-    such as --logs for abbreviations of its --logs-specs.
-    """
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "cm3d_pipeline.training.command"]
-    env = dict(os.environ, **{ARGV_ENV: json.dumps(sys.argv[1:])})
-    logger.info("launching %d processes: %s (arguments in $%s)", nproc, " ".join(cmd), ARGV_ENV)
-    return subprocess.call(cmd, env=env)
 
 
 # -- cm3d predict -------------------------------------------------------------------------------
@@ -211,9 +199,3 @@ def _ground_truth(reader: Any, scenes: list[str]) -> Any:
             raise TrainingDataError(f"--gt-out: scene {scene} ({log.path}) has no ground-truth annotations")
         tables += [log.annotations(i) for i in range(log.num_keyframes)]
     return pa.concat_tables([t for t in tables if t is not None])
-
-
-if __name__ == "__main__":  # a torchrun worker started by _launch_torchrun
-    from cm3d_pipeline.cli import main
-
-    sys.exit(main(json.loads(os.environ[ARGV_ENV])))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 
-from cm3d_pipeline.quiet import quiet_dagster
+from cm3d_pipeline.orchestration.quiet import quiet_dagster
 
 quiet_dagster()  # before the asset modules import: their beta APIs warn at definition time
 
@@ -147,5 +147,7 @@ def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, o
     )
 
 
-# The models and labeling settings of $CM3D_HOME/resources.json when it exists (cm3d demo writes one).
-defs = build_definitions(resources=build_resources(**load_resource_settings()))
+def code_location() -> dg.Definitions:
+    """The code location as Dagster loads it: the models and labeling settings of
+    $CM3D_HOME/resources.json when it exists (cm3d demo writes one), read now, not at import."""
+    return build_definitions(resources=build_resources(**load_resource_settings()))

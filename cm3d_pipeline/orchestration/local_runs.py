@@ -15,10 +15,16 @@ from typing import Any, Callable
 
 import dagster as dg
 
+from assets.checks import ASSET_CHECKS
+from assets.partitions import register_scene_partitions, scene_frame_range_tags
+from assets.training import stage_run_requests
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.orchestration import definitions as d
+from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.storage import as_path
+from resources.labeling import LabelingSettings
 
 logger = logging.getLogger(__name__)
 
@@ -49,9 +55,6 @@ def materialize_selection(instance: dg.DagsterInstance, selection: list, resourc
                           **kwargs: Any) -> dg.ExecuteInProcessResult:
     """One in-process run of `selection` among the code location's assets and checks, as the job of
     that selection runs it (kwargs: partition_key, tags, run_config)."""
-    from assets.checks import ASSET_CHECKS
-    from cm3d_pipeline import definitions as d
-
     return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources, **kwargs)
 
 
@@ -84,9 +87,6 @@ def run_scenes(
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails
         and not `keep_going`; SensorLogError for an unreadable log, likewise.
     """
-    from assets.partitions import register_scene_partitions, scene_frame_range_tags
-    from cm3d_pipeline import definitions as d
-
     found = discover_logs(log_dir)
     chosen = scenes if scenes is not None else sorted(found)
     counts, results = {}, []
@@ -100,8 +100,6 @@ def run_scenes(
             logger.error("scene %s: not labeled: %s", scene, exc)
             results.append(SceneRunResult(scene, 0, (), 0.0, error=str(exc)))
     register_scene_partitions(instance, counts)
-    from resources.labeling import LabelingSettings
-
     res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
     if labeling_overrides:
         res["labeling"] = LabelingSettings.from_overrides(labeling_overrides)
@@ -167,9 +165,6 @@ def run_training_chain(
     Raises:
         dagster.DagsterExecutionStepExecutionError (wrapping the stage's error) when a stage fails.
     """
-    from assets.training import stage_run_requests
-    from cm3d_pipeline import definitions as d
-
     graph = graph or d.TRAINING
     res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
     everything = d.LABELING_ASSETS + graph.assets
@@ -209,6 +204,4 @@ def _materialized(instance: dg.DagsterInstance, asset: dg.AssetsDefinition, part
 
 def ablation_instance(out_dir: str | Path) -> dg.DagsterInstance:
     """The ablation rows' own Dagster instance, `<out>/dagster` (created when missing)."""
-    from cm3d_pipeline.quiet import prepare_instance_home
-
     return dg.DagsterInstance.from_config(str(prepare_instance_home(Path(out_dir) / "dagster")))

@@ -1,7 +1,7 @@
 """Seeded synthetic driving scenes with exact ground truth, written as cm3d MCAP logs.
 
 See docs/synthetic-world.md. Public API (importing this package is cheap; each name loads its
-module on first use, so `cm3d --help`, which imports `cm3d_pipeline.synth.command`, does not
+module on first use, so `cm3d --help`, which imports `cm3d_pipeline.commands.synth`, does not
 pay for OpenCV and the MCAP writer):
 
     SynthConfig                                   cm3d_pipeline.synth.config

@@ -6,12 +6,21 @@ by the global counts and averages gradients through DistributedDataParallel. Bat
 uses statistics of the global batch: torch's SyncBatchNorm on CUDA, and on the CPU (where
 SyncBatchNorm refuses to run) `AllReduceBatchNorm`, which all-reduces the moments with autograd,
 so N processes compute what one process computes over the same frames.
+
+`train_under_torchrun` is the one way training starts several processes (the model assets'
+`nproc` and `cm3d train --nproc`): it writes the job to a folder and runs torchrun over the
+worker module `cm3d_pipeline.training.torchrun_worker`.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import subprocess
+import sys
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
 
 import torch
 import torch.distributed as dist
@@ -19,7 +28,16 @@ import torch.distributed.nn.functional as dist_fn
 from torch import Tensor, nn
 from torch.nn.modules.batchnorm import _BatchNorm
 
+from cm3d_pipeline.atomic import atomic_write_json
+from cm3d_pipeline.training.config import TrainingConfig
 from cm3d_pipeline.training.errors import TrainingDataError
+from cm3d_pipeline.training.frames import FrameRef
+from cm3d_pipeline.training.split import frames_to_json
+
+logger = logging.getLogger(__name__)
+
+WORKER_MODULE = "cm3d_pipeline.training.torchrun_worker"
+JOB_FILE = "job.json"
 
 
 @dataclass(frozen=True)
@@ -123,3 +141,36 @@ def sync_batchnorm(model: nn.Module, device: torch.device) -> nn.Module:
         else:
             sync_batchnorm(child, device)
     return model
+
+
+def train_under_torchrun(
+    config: TrainingConfig, frames: Sequence[FrameRef], *, log_dir: str | Path, label_root: str | Path, targets: str,
+    run_dir: str | Path, init: str | Path | None, device: str, nproc: int, restart: bool = False,
+    capture_output: bool = True,
+) -> None:
+    """Train `config` on exactly `frames` into `run_dir` with `nproc` torchrun processes (rank 0 writes).
+
+    The job travels as `<run_dir>/../.<name>.inputs/job.json`, read by the worker module: no
+    command line is parsed twice (torchrun's own parser would take options such as --logs).
+
+    Args:
+        capture_output: keep the workers' output (the model assets) or let it reach the terminal
+            (`cm3d train --nproc`).
+
+    Raises:
+        TrainingDataError: torchrun or a worker failed; the message ends with the last lines it printed.
+    """
+    run_dir = Path(run_dir)
+    job_dir = run_dir.parent / f".{run_dir.name}.inputs"
+    atomic_write_json(job_dir / JOB_FILE, {
+        "config": config.to_dict(), "frames": frames_to_json(frames), "log_dir": str(log_dir), "label_root": str(label_root),
+        "targets": targets, "run_dir": str(run_dir), "init": str(init) if init is not None else None, "device": device,
+        "restart": restart})
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", WORKER_MODULE, str(job_dir)]
+    logger.info("training %s under torchrun with %d processes into %s", targets, nproc, run_dir)
+    done = subprocess.run(cmd, capture_output=capture_output, text=True)
+    if done.returncode != 0:
+        tail = ((done.stderr or done.stdout or "") if capture_output else "").strip().splitlines()[-5:]
+        detail = f": {' | '.join(tail)}" if tail else " (the workers' output is above)"
+        raise TrainingDataError(f"torchrun training of {targets} into {run_dir} failed (exit {done.returncode}){detail}")

@@ -11,16 +11,14 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from cm3d_pipeline.atomic import atomic_write, atomic_write_json
+from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.training.checkpoint import file_sha256
 from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.distributed import train_under_torchrun
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameRef
 from cm3d_pipeline.training.split import frames_to_json
@@ -56,7 +54,8 @@ def train_model(
     if nproc > 1:
         if existing_run(run_dir, config, data, init_path, replace=True) is None and run_dir.exists():
             shutil.rmtree(run_dir)
-        _train_under_torchrun(config, data.frames, log_dir, label_root, targets, run_dir, init_path, device, nproc)
+        train_under_torchrun(config, data.frames, log_dir=log_dir, label_root=label_root, targets=targets, run_dir=run_dir,
+                             init=init_path, device=device, nproc=nproc)
     else:
         train_detector(config, data, run_dir, init=init_path, device=device, replace_other_run=True)
     summary = json.loads((run_dir / SUMMARY_NAME).read_text())
@@ -74,25 +73,3 @@ def train_model(
         "epochs": summary["epochs_done"], "final_loss": last.get("loss"), "seconds": summary["seconds"],
         "world_size": summary["world_size"], "device": summary["device"], "config": config.to_dict(),
     }
-
-
-def _train_under_torchrun(config: TrainingConfig, frames: Sequence[FrameRef], log_dir: str | Path, label_root: str | Path,
-                          targets: str, run_dir: Path, init: Path | None, device: str, nproc: int) -> None:
-    """`cm3d train --nproc N` over the same config and frames, as a subprocess; raises on failure."""
-    from cm3d_pipeline.training.command import ARGV_ENV
-
-    inputs = run_dir.parent / f".{run_dir.name}.inputs"
-    atomic_write_json(inputs / "config.json", config.to_dict())
-    atomic_write_json(inputs / "frames.json", frames_to_json(frames))
-    argv = ["train", "--config", str(inputs / "config.json"), "--frames", str(inputs / "frames.json"), "--logs", str(log_dir),
-            "--labels", str(label_root), "--targets", targets, "--out", str(run_dir), "--device", device,
-            "--copy-paste", "on" if config.augment.copy_paste else "off"]
-    if init is not None:
-        argv += ["--init", str(init)]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "cm3d_pipeline.training.command"]
-    logger.info("training under torchrun with %d processes: cm3d %s", nproc, " ".join(argv))
-    done = subprocess.run(cmd, env=dict(os.environ, **{ARGV_ENV: json.dumps(argv)}), capture_output=True, text=True)
-    if done.returncode != 0:
-        tail = (done.stderr or done.stdout).strip().splitlines()[-5:]
-        raise TrainingDataError(f"torchrun training of {targets} into {run_dir} failed (exit {done.returncode}): {' | '.join(tail)}")

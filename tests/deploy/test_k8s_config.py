@@ -20,7 +20,7 @@ MODEL_STEPS = {"camera_detections", "camera_masks"}
 
 @pytest.fixture(scope="module")
 def k8s_defs() -> dg.Definitions:
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("CM3D_EXECUTOR", "k8s")
@@ -88,7 +88,7 @@ def test_the_gpu_step_config_can_be_replaced_and_a_bad_one_is_refused(monkeypatc
 
 
 def test_an_unknown_executor_is_refused_naming_the_choices(monkeypatch: pytest.MonkeyPatch) -> None:
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
 
     monkeypatch.setenv("CM3D_EXECUTOR", "celery")
     with pytest.raises(ValueError, match="choose multiprocess, in_process or k8s"):
@@ -97,7 +97,7 @@ def test_an_unknown_executor_is_refused_naming_the_choices(monkeypatch: pytest.M
 
 
 def test_the_default_executor_forks_steps_from_a_preloaded_server_and_honours_run_config(monkeypatch: pytest.MonkeyPatch) -> None:
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
 
     monkeypatch.delenv("CM3D_EXECUTOR", raising=False)
     monkeypatch.setenv("CM3D_MAX_CONCURRENT_STEPS", "3")

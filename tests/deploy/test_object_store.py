@@ -64,7 +64,7 @@ def labeled(uploaded: Path, postgres: PostgresServer, tmp_path_factory: pytest.T
     env = {**os.environ, **postgres.env(db), "DAGSTER_HOME": str(home), "CM3D_HOME": str(home / "data")}
     # The code location over the same bucket, with the models `cm3d label` is given below.
     save_resource_settings(home / "data", detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"))
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "label", "--logs", LOGS, "--labels", LABELS,
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", LOGS, "--labels", LABELS,
                            "--detector", "oracle", "--segmenter", "box"], env=env, capture_output=True, text=True,
                           timeout=600, cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -129,7 +129,7 @@ def test_two_scene_runs_at_once_on_the_multiprocess_executor_over_the_bucket(lab
 def test_cm3d_eval_and_export_work_on_the_bucket(labeled: dict) -> None:
     scene = SCENES[0]
     metrics_url = f"{EXPORTS}/{scene}_metrics.json"
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "eval", "--gt", f"{EXPORTS}/{scene}_gt.json",
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "eval", "--gt", f"{EXPORTS}/{scene}_gt.json",
                            "--pred", f"{EXPORTS}/{scene}_results.json", "--out", metrics_url],
                           env=labeled["env"], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -138,7 +138,7 @@ def test_cm3d_eval_and_export_work_on_the_bucket(labeled: dict) -> None:
     assert written["mAP"] == pytest.approx(LabelStore(LABELS).read("pseudo_label_eval", scene)["mAP"], abs=1e-9)
 
     out = f"s3://{BUCKET}/drives/export-again"
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "export", "--format", "nuscenes", "--labels", LABELS,
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "export", "--format", "nuscenes", "--labels", LABELS,
                            "--logs", LOGS, "--out", out, "--scenes", scene],
                           env=labeled["env"], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -36,7 +36,7 @@ def demo(postgres: PostgresServer, tmp_path_factory: pytest.TempPathFactory) -> 
     home = instance_home(root / "dagster-home")
     out = root / "demo"
     env = {**os.environ, **postgres.env(DB), "DAGSTER_HOME": str(home)}
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "demo", "--out", str(out), "--scenes", "1",
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "demo", "--out", str(out), "--scenes", "1",
                            "--keyframes", "2", "--segmenter", "box"], env=env, capture_output=True, text=True, timeout=600,
                           cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from cm3d_pipeline.errors import Cm3dError
-from cm3d_pipeline.evaluation import command
+from cm3d_pipeline.commands import evaluate as command
 from cm3d_pipeline.evaluation.synthetic import SyntheticOptions, synthetic_case
 
 
@@ -129,7 +129,7 @@ def test_malformed_json_reaches_the_cli(files, tmp_path):
 
 
 def test_through_the_cm3d_entry_point(files, capsys):
-    cli = pytest.importorskip("cm3d_pipeline.cli")
+    cli = pytest.importorskip("cm3d_pipeline.commands.cli")
     try:
         cli.build_parser()
     except ImportError as exc:  # another subcommand's module is not there yet
@@ -161,7 +161,7 @@ def test_a_closed_pipe_ends_the_command_quietly(files):
     import sys
 
     gt, pred, _ = files
-    proc = subprocess.Popen([sys.executable, "-m", "cm3d_pipeline.cli", "eval", "--gt", str(gt), "--pred", str(pred)],
+    proc = subprocess.Popen([sys.executable, "-m", "cm3d_pipeline.commands.cli", "eval", "--gt", str(gt), "--pred", str(pred)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # the reader is gone before the first line (as `| head -0`)
     err = proc.stderr.read().decode()

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute  # noqa: F401
 
-from cm3d_pipeline.cli import main
+from cm3d_pipeline.commands.cli import main
 from cm3d_pipeline.evaluation.config import NUSCENES_CLASS_RANGE_M
 from cm3d_pipeline.evaluation.results_json import SampleRecord, boxes_to_ground_truth, boxes_to_results, write_json_atomic
 from cm3d_pipeline.importers.nusc_sample import import_nusc_sample

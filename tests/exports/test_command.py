@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from cm3d_pipeline.errors import Cm3dError
-from cm3d_pipeline.exports import command
+from cm3d_pipeline.commands import export as command
 from cm3d_pipeline.exports.foxglove import read_pseudo_labels
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.scenes import build_manifest, frame_key

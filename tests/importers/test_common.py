@@ -10,7 +10,7 @@ import pytest
 
 from cm3d_pipeline.errors import DatasetError
 from cm3d_pipeline.geometry import make_transform, matrix_to_quat, yaw_to_quat
-from cm3d_pipeline.importers import command
+from cm3d_pipeline.commands import import_logs as command
 from cm3d_pipeline.importers._av2_map import centreline, resample
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.importers._common import (

@@ -260,7 +260,7 @@ def test_cm3d_import_prints_its_summary_once(nusc_sample_dir: Path, tmp_path: Pa
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", "import", "nusc-sample", str(nusc_sample_dir),
+    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "import", "nusc-sample", str(nusc_sample_dir),
                            "--out", str(tmp_path / "out"), "--scene-name", "scene-0061"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     everything = done.stdout + done.stderr

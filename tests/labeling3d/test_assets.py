@@ -69,9 +69,9 @@ def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Pat
 
 
 def test_fusion_calibration_is_fitted_on_held_out_scenes_and_used_by_fusion(tmp_path: Path) -> None:
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
     from cm3d_pipeline.labeling.fusion import load_calibration
-    from cm3d_pipeline.local_runs import run_scenes
+    from cm3d_pipeline.orchestration.local_runs import run_scenes
     from cm3d_pipeline.synth import SynthConfig, generate_scene
     from resources.models import Detector2D, Segmenter
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from cm3d_pipeline.ablation import flat_overrides, run_ablation
+from cm3d_pipeline.commands.ablation import flat_overrides, run_ablation
 from cm3d_pipeline.labeling.config import LabelingConfig, ablation_configs
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.synth import SynthConfig, generate_scene
@@ -44,7 +44,7 @@ def test_ablation_asset_reads_the_rows_cm3d_ablation_ran(tmp_path: Path) -> None
     import dagster as dg
 
     from assets.evaluation import ablation_table
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
 
     logs = tmp_path / "logs"
     generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=1, name="synth-0000")

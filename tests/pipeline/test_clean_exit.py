@@ -65,7 +65,7 @@ def test_cm3d_label_exits_cleanly_run_after_run(tmp_path: Path) -> None:
     logs = tmp_path / "logs"
     generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=1, image_width=64, image_height=36),
                    seed=0, name="synth-0000")
-    cmd = [sys.executable, "-m", "cm3d_pipeline.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
+    cmd = [sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
            "--detector", "oracle", "--segmenter", "box"]
     statuses = _statuses(cmd, tmp_path, RUNS)
     assert [s for s, _ in statuses] == [0] * RUNS, statuses

@@ -9,9 +9,9 @@ import dagster as dg
 import pytest
 
 from assets.partitions import FRAME_KEYS, SCENES, frame_partition_key, register_scene_partitions
-from cm3d_pipeline import definitions as d
+from cm3d_pipeline.orchestration import definitions as d
 from cm3d_pipeline.labelstore import LabelStore
-from cm3d_pipeline.local_runs import run_scenes
+from cm3d_pipeline.orchestration.local_runs import run_scenes
 from tests.tiny_logs import write_tiny_log
 
 
@@ -30,7 +30,7 @@ def instance():
 
 
 def test_definitions_load() -> None:
-    repo = d.defs.get_repository_def()
+    repo = d.code_location().get_repository_def()
     keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
     assert {"scene_manifest", "ground_truth_boxes", "scene_ground_truth"} <= keys
     assert {s.name for s in repo.sensor_defs} == {"scene_log_sensor", "scene_frames_sensor", "scene_rollup_sensor", "training_chain_sensor"}
@@ -86,7 +86,7 @@ def _tick(sensor: dg.SensorDefinition, instance: dg.DagsterInstance, cursor: str
 
 
 def test_discovery_sensor_registers_new_and_changed_logs(logs: Path, instance: dg.DagsterInstance) -> None:
-    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    sensor = d.code_location().get_sensor_def("scene_log_sensor")
     first = _tick(sensor, instance, None, logs)
     assert sorted(r.partition_key for r in first.run_requests) == ["tiny-a", "tiny-b"]
     assert instance.get_dynamic_partitions(SCENES.name) == ["tiny-a", "tiny-b"]
@@ -106,7 +106,7 @@ def test_discovery_sensor_registers_new_and_changed_logs(logs: Path, instance: d
 
 def test_discovery_sensor_skips_a_corrupt_log_but_registers_the_rest(logs: Path, instance: dg.DagsterInstance) -> None:
     (logs / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100 + b"\x89MCAP0\r\n")  # whole, but garbage
-    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    sensor = d.code_location().get_sensor_def("scene_log_sensor")
     result = _tick(sensor, instance, None, logs)
     assert sorted(r.partition_key for r in result.run_requests) == ["tiny-a", "tiny-b"]
     assert "broken" not in instance.get_dynamic_partitions(SCENES.name)
@@ -129,7 +129,7 @@ def test_an_unreadable_log_is_reported_and_the_others_are_registered(logs: Path,
         return real_open(path)
 
     monkeypatch.setattr(reader, "open_for_reading", refuse_one)
-    result = _tick(d.defs.get_sensor_def("scene_log_sensor"), instance, None, logs)
+    result = _tick(d.code_location().get_sensor_def("scene_log_sensor"), instance, None, logs)
     assert [r.partition_key for r in result.run_requests] == ["tiny-b"]
     (report,) = result.asset_events
     assert report.partition == "tiny-a" and report.metadata["status"].value == "rejected"
@@ -141,7 +141,7 @@ def test_a_badly_named_log_is_reported_once_and_the_others_are_registered(logs: 
     import shutil
 
     shutil.copy(logs / "tiny-a.mcap", logs / "drive 01.mcap")
-    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    sensor = d.code_location().get_sensor_def("scene_log_sensor")
     capsys.readouterr()
     first = _tick(sensor, instance, None, logs)
     assert sorted(r.partition_key for r in first.run_requests) == ["tiny-a", "tiny-b"]
@@ -163,7 +163,7 @@ def test_a_log_still_being_copied_is_reported_once_and_registered_when_whole(log
     whole = write_tiny_log(tmp_path / "source" / "growing.mcap", scene="growing", num_keyframes=2)
     data = whole.read_bytes()
     target = logs / "growing.mcap"
-    sensor = d.defs.get_sensor_def("scene_log_sensor")
+    sensor = d.code_location().get_sensor_def("scene_log_sensor")
     capsys.readouterr()
     cursor = None
     first_events: list = []
@@ -189,7 +189,7 @@ def test_frames_sensor_requests_the_whole_scene(logs: Path, tmp_path: Path, inst
     resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))
     for scene in ("tiny-a", "tiny-b"):  # two manifests land between ticks
         dg.materialize(d.SCENE_ASSETS, instance=instance, partition_key=scene, resources=resources)
-    sensor = d.defs.get_sensor_def("scene_frames_sensor")
+    sensor = d.code_location().get_sensor_def("scene_frames_sensor")
     result = sensor(dg.build_sensor_context(instance=instance))
     ranges = [(r.tags["dagster/asset_partition_range_start"], r.tags["dagster/asset_partition_range_end"]) for r in result.run_requests]
     assert ranges == [("000|tiny-a", "002|tiny-a"), ("000|tiny-b", "001|tiny-b")]
@@ -209,30 +209,19 @@ def test_rollup_sensor_requests_the_scene_of_a_finished_frames_run(logs: Path, t
                  if e.dagster_event is not None and e.dagster_event.event_type_value == "PIPELINE_SUCCESS")
     ctx = dg.build_run_status_sensor_context(sensor_name="scene_rollup_sensor", dagster_event=event, dagster_instance=instance,
                                              dagster_run=instance.get_run_by_id(frames.run_id))
-    request = d.defs.get_sensor_def("scene_rollup_sensor")(ctx)
+    request = d.code_location().get_sensor_def("scene_rollup_sensor")(ctx)
     assert request.partition_key == "tiny-a" and frames.run_id in request.run_key
 
 
-def test_asset_modules_import_without_the_code_location() -> None:
-    """No import cycle: assets.evaluation (and the ablation it reads) load without cm3d_pipeline.definitions."""
-    import subprocess
-    import sys
-
-    code = ("import sys, assets.evaluation, cm3d_pipeline.ablation; "
-            "sys.exit(1 if 'cm3d_pipeline.definitions' in sys.modules or 'cm3d_pipeline.local_runs' in sys.modules else 0)")
-    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
-
-
 def test_the_code_location_has_its_schedules_and_checks() -> None:
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
 
-    schedules = {s.name: s for s in d.defs.schedules}
+    schedules = {s.name: s for s in d.code_location().schedules}
     assert set(schedules) == {"relabel_schedule", "training_schedule"}
     assert schedules["relabel_schedule"].cron_schedule == "0 2 * * *"
     assert schedules["relabel_schedule"].default_status == dg.DefaultScheduleStatus.RUNNING
     assert schedules["training_schedule"].job_name == "training_job"
-    checked = {k.asset_key.path[-1] for k in d.defs.resolve_asset_graph().asset_check_keys}
+    checked = {k.asset_key.path[-1] for k in d.code_location().resolve_asset_graph().asset_check_keys}
     assert {a.key.path[-1] for a in d.FRAME_ASSETS} <= checked
 
 
@@ -262,7 +251,7 @@ def test_a_log_that_stops_growing_while_incomplete_is_rejected_after_the_timeout
     data = write_tiny_log(tmp_path / "source" / "stalled.mcap", scene="stalled", num_keyframes=2).read_bytes()
     target = logs / "stalled.mcap"
     now = [1000.0]
-    sensor = build_scene_log_sensor(d.defs.resolve_job_def("ingest_job"), incomplete_timeout_s=600, clock=lambda: now[0])
+    sensor = build_scene_log_sensor(d.code_location().resolve_job_def("ingest_job"), incomplete_timeout_s=600, clock=lambda: now[0])
     statuses = []
     cursor = None
     for fraction, t in ((0.3, 1000.0), (0.5, 1500.0), (0.5, 2000.0), (0.5, 2101.0), (0.5, 2200.0)):

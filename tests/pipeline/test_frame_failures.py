@@ -11,7 +11,7 @@ import pyarrow as pa
 import pytest
 
 from assets.partitions import register_scene_partitions
-from cm3d_pipeline import definitions as d
+from cm3d_pipeline.orchestration import definitions as d
 
 from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.labelstore import LabelStore
@@ -30,7 +30,7 @@ FRAME_ASSETS = ("camera_detections", "camera_masks", "lidar_sweeps", "frame_cubo
 def _label(tmp_path: Path, logs: Path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "CM3D_VERBOSE"}
     env.update(DAGSTER_HOME=str(tmp_path / "dagster"), CM3D_HOME=str(tmp_path), PYTHONPATH=str(REPO_ROOT))
-    cmd = [sys.executable, "-m", "cm3d_pipeline.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
+    cmd = [sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
            "--detector", "oracle", "--segmenter", "box"]
     return subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=600)
 

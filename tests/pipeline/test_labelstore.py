@@ -64,7 +64,7 @@ def test_scene_and_frame_names_never_build_a_path_outside_the_store(tmp_path: Pa
 @pytest.mark.parametrize("name", ["..", "../../etc", "a/b", "a|b", "/abs", "x" * 200])
 def test_every_command_that_takes_a_scene_name_refuses_a_bad_one_in_one_line(name: str, tmp_path: Path, capsys,
                                                                               nusc_sample_dir: Path) -> None:
-    from cm3d_pipeline import cli
+    from cm3d_pipeline.commands import cli
 
     from tests.tiny_logs import write_tiny_log
 
@@ -82,7 +82,7 @@ def test_every_command_that_takes_a_scene_name_refuses_a_bad_one_in_one_line(nam
 
 
 def test_cli_commands_refuse_bad_scene_names_in_one_line(tmp_path: Path, capsys) -> None:
-    from cm3d_pipeline import cli
+    from cm3d_pipeline.commands import cli
 
     store = LabelStore(tmp_path / "labels")
     store.write("scene_manifest", {"scene": "ok"}, scene="ok")

@@ -29,7 +29,7 @@ CLASS_AGNOSTIC_MAP = 0.1037  # the LiDAR-only labels of the two keyframes agains
 def _cm3d(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "CM3D_VERBOSE"}
     env.update(DAGSTER_HOME=str(tmp_path / "dagster"), CM3D_HOME=str(tmp_path), PYTHONPATH=str(REPO))
-    return subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", *args], cwd=REPO, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=600)
 
 

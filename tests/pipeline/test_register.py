@@ -6,7 +6,7 @@ from pathlib import Path
 
 import dagster as dg
 
-from cm3d_pipeline.cli import main
+from cm3d_pipeline.commands.cli import main
 from tests.tiny_logs import write_tiny_log
 
 

@@ -10,8 +10,8 @@ import pytest
 from assets.lifting import nms_cuboids
 from assets.partitions import frame_partition_key, scene_frame_range_tags
 from assets.schedules import build_relabel_schedule
-from cm3d_pipeline import definitions as d
-from cm3d_pipeline.local_runs import run_scenes
+from cm3d_pipeline.orchestration import definitions as d
+from cm3d_pipeline.orchestration.local_runs import run_scenes
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
@@ -134,10 +134,10 @@ def test_a_changed_log_makes_its_scene_stale_once_re_ingested(labelled: dict) ->
 TICK = """
 import json, sys
 import dagster as dg
-from cm3d_pipeline import definitions as d
+from cm3d_pipeline.orchestration import definitions as d
 from assets.lifting import nms_cuboids
 instance = dg.DagsterInstance.get()
-schedule = d.defs.get_schedule_def("relabel_schedule")
+schedule = d.code_location().get_schedule_def("relabel_schedule")
 if sys.argv[1] == "bump":  # what editing nms_cuboids' code_version in assets/lifting.py does to the code location
     from assets.schedules import build_relabel_schedule
     bumped = nms_cuboids.map_asset_specs(lambda spec: spec.replace_attributes(code_version="bumped"))
@@ -155,7 +155,7 @@ def test_after_cm3d_demo_the_code_location_sees_nothing_stale_until_a_stage_chan
     import subprocess
     import sys
 
-    from cm3d_pipeline import cli
+    from cm3d_pipeline.commands import cli
 
     demo = tmp_path / "demo"
     assert cli.main(["demo", "--out", str(demo), "--scenes", "2", "--keyframes", "2", "--segmenter", "box"]) == 0

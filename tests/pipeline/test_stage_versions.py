@@ -17,9 +17,9 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from cm3d_pipeline import definitions as d
+from cm3d_pipeline.orchestration import definitions as d
 from cm3d_pipeline.labelstore import LabelStore
-from cm3d_pipeline.local_runs import run_scenes
+from cm3d_pipeline.orchestration.local_runs import run_scenes
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from resources.models import Detector2D, Segmenter
 

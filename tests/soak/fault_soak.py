@@ -79,7 +79,7 @@ class Soak:
 
 def resources(root: Path) -> dict[str, object]:
     """The code location's resources on the soak's folders, with the fast offline 2D models."""
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
     from resources.models import Detector2D, Segmenter
 
     return {**d.build_resources(log_dir=str(root / "logs"), label_root=str(root / "labels")),
@@ -88,7 +88,7 @@ def resources(root: Path) -> dict[str, object]:
 
 def materialize(instance: Any, root: Path, selection: list, **kwargs: Any) -> Any:
     """One run of `selection` on the soak's resources, as the job of that selection would run it."""
-    from cm3d_pipeline.local_runs import materialize_selection, quiet_run_config
+    from cm3d_pipeline.orchestration.local_runs import materialize_selection, quiet_run_config
 
     return materialize_selection(instance, selection, resources(root),
                                  run_config=kwargs.pop("run_config", quiet_run_config("CRITICAL")), **kwargs)
@@ -146,10 +146,10 @@ def finish_growing(soak: Soak) -> None:
 def _tick(soak: Soak, sensor_name: str, cursor: str | None) -> Any:
     import dagster as dg
 
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
 
     ctx = dg.build_sensor_context(instance=soak.instance, cursor=cursor, resources=resources(soak.root))
-    result = d.defs.get_sensor_def(sensor_name)(ctx)
+    result = d.code_location().get_sensor_def(sensor_name)(ctx)
     for request in result.dynamic_partitions_requests or []:  # what the daemon applies before launching
         soak.instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))
     return result
@@ -158,8 +158,8 @@ def _tick(soak: Soak, sensor_name: str, cursor: str | None) -> Any:
 def sensor_pass(soak: Soak) -> int:
     """One tick of each sensor and every run they request; returns the number of runs."""
     from assets.discovery import RANGE_START_TAG
-    from cm3d_pipeline import definitions as d
-    from cm3d_pipeline.local_runs import failure_message, quiet_run_config
+    from cm3d_pipeline.orchestration import definitions as d
+    from cm3d_pipeline.orchestration.local_runs import failure_message, quiet_run_config
     from resources.label_store import split_partition_key
 
     found = _tick(soak, "scene_log_sensor", soak.log_cursor)
@@ -194,7 +194,7 @@ def sensor_pass(soak: Soak) -> int:
 def run_frames(root: Path, scene: str) -> None:
     """One frames_job run over all frames of `scene` (the subprocess of the kill and race steps)."""
     from assets.partitions import scene_frame_range_tags
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
     from cm3d_pipeline.labelstore import LabelStore
 
     manifest = LabelStore(root / "labels").read("scene_manifest", scene)
@@ -240,7 +240,7 @@ def concurrent_runs(soak: Soak, scene: str) -> dict:
 # -- checks ---------------------------------------------------------------------------------------
 def scene_digest(labels: Path, scene: str) -> tuple[str, list[str]]:
     """A digest of every per-frame output of `scene`, and the problems found (missing, unreadable)."""
-    from cm3d_pipeline import definitions as d
+    from cm3d_pipeline.orchestration import definitions as d
     from cm3d_pipeline.labelstore import LabelStore
 
     store = LabelStore(labels)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cm3d_pipeline.cli import main
+from cm3d_pipeline.commands.cli import main
 from cm3d_pipeline.sensors import SceneLog
 
 

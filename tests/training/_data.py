@@ -5,13 +5,14 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.scenes import discover_logs, frame_key
 from cm3d_pipeline.sensors.reader import SceneLog
-from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.config import GridConfig, TrainingConfig
 from cm3d_pipeline.training.head import DetectorOutput, TaskOutput
 from cm3d_pipeline.training.targets import TaskTargets
 
@@ -51,3 +52,16 @@ def perfect_output(targets: list[TaskTargets], config: TrainingConfig) -> Detect
         box[0, :, t.index[t.mask]] = t.box[t.mask].T
         tasks.append(TaskOutput(logits, box.view(1, -1, H, W)))
     return DetectorOutput(tasks)
+
+
+def reference_pillar_groups(points: np.ndarray, batch: np.ndarray, grid: GridConfig) -> dict[tuple[int, int, int], list[int]]:
+    """The plain version: a dict from (frame, row, column) to the first max_points in-range point indices."""
+    r, (sx, sy) = grid.point_range_m, grid.pillar_size_m
+    groups: dict[tuple[int, int, int], list[int]] = {}
+    for i, (p, b) in enumerate(zip(points, batch)):
+        if not (r[0] <= p[0] < r[3] and r[1] <= p[1] < r[4] and r[2] <= p[2] < r[5]):
+            continue
+        key = (int(b), int((p[1] - r[1]) // sy), int((p[0] - r[0]) // sx))
+        if len(groups.setdefault(key, [])) < grid.max_points_per_pillar:
+            groups[key].append(i)
+    return groups

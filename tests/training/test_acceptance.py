@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from cm3d_pipeline import cli
+from cm3d_pipeline.commands import cli
 
 
 @pytest.mark.study

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from cm3d_pipeline import cli
+from cm3d_pipeline.commands import cli
 from cm3d_pipeline.sensors.reader import SceneLog
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,7 +65,7 @@ def test_predictions_cover_every_keyframe_and_evaluate(train_root: Path, trained
 
 
 def _cm3d(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cm3d_pipeline.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", *args], capture_output=True, text=True,
                           env=dict(os.environ, PYTHONPATH=str(REPO)))
 
 

@@ -16,9 +16,9 @@ from dagster._core.definitions.data_version import StaleStatus
 from dagster._utils.test.data_versions import get_stale_status_resolver
 
 from assets.training import CHAIN_TAG, build_training_graph, training_chain_sensor
-from cm3d_pipeline import definitions as d
+from cm3d_pipeline.orchestration import definitions as d
 from cm3d_pipeline.labelstore import LabelStore
-from cm3d_pipeline.local_runs import run_scenes, run_training_chain
+from cm3d_pipeline.orchestration.local_runs import run_scenes, run_training_chain
 from cm3d_pipeline.synth import SynthConfig, generate_scenes
 from cm3d_pipeline.training.checkpoint import read_checkpoint
 from resources.models import Detector2D, Segmenter

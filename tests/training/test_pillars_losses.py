@@ -11,7 +11,7 @@ from cm3d_pipeline.training.losses import centerpoint_loss, focal_loss_sum
 from cm3d_pipeline.training.model import build_centerpoint
 from cm3d_pipeline.training.pillars import PillarFeatureNet, Pillarizer, scatter_to_bev
 from cm3d_pipeline.training.targets import TaskTargets, assign_targets
-from tests.training._data import perfect_output, tiny
+from tests.training._data import perfect_output, reference_pillar_groups, tiny
 
 GRID = GridConfig(point_range_m=(-4.0, -4.0, -2.0, 4.0, 4.0, 2.0), pillar_size_m=(1.0, 1.0), max_points_per_pillar=3,
                   max_pillars_train=100, max_pillars_test=100)
@@ -22,25 +22,12 @@ def _points(rng: np.random.Generator, n: int) -> torch.Tensor:
     return torch.from_numpy(pts.astype(np.float32))
 
 
-def _reference_groups(points: np.ndarray, batch: np.ndarray, grid: GridConfig) -> dict[tuple[int, int, int], list[int]]:
-    """The plain version: a dict from (frame, row, column) to the first max_points in-range point indices."""
-    r, (sx, sy) = grid.point_range_m, grid.pillar_size_m
-    groups: dict[tuple[int, int, int], list[int]] = {}
-    for i, (p, b) in enumerate(zip(points, batch)):
-        if not (r[0] <= p[0] < r[3] and r[1] <= p[1] < r[4] and r[2] <= p[2] < r[5]):
-            continue
-        key = (int(b), int((p[1] - r[1]) // sy), int((p[0] - r[0]) // sx))
-        if len(groups.setdefault(key, [])) < grid.max_points_per_pillar:
-            groups[key].append(i)
-    return groups
-
-
 def test_pillars_match_the_plain_grouping() -> None:
     rng = np.random.default_rng(0)
     points = _points(rng, 400)
     batch = torch.from_numpy(rng.integers(0, 2, 400))
     pillars = Pillarizer(GRID).train()(points, batch, 2)
-    expected = _reference_groups(points.numpy(), batch.numpy(), GRID)
+    expected = reference_pillar_groups(points.numpy(), batch.numpy(), GRID)
     nx, ny = GRID.grid_shape
     got: dict[tuple[int, int, int], list[tuple]] = {}
     for p, idx in zip(pillars.points.numpy(), pillars.pillar_of_point.numpy()):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cm3d_pipeline import cli
+from cm3d_pipeline.commands import cli
 
 
 def _rows(doc: dict) -> dict:
@@ -22,7 +22,7 @@ def test_smoke_study_stopped_and_resumed_writes_the_table_through_dagster(tmp_pa
     """The study stops after its first fine-tuning run; --resume keeps what was done and finishes the table."""
     import dagster as dg
 
-    from cm3d_pipeline import local_runs
+    from cm3d_pipeline.orchestration import local_runs
 
     out = tmp_path / "study"
     argv = ["study", "label-efficiency", "--out", str(out), "--preset", "smoke", "--budgets", "50,100"]

@@ -31,7 +31,7 @@ SMALL_ARGS = ["--set", "grid.point_range_m=[-25.6,-25.6,-5,25.6,25.6,3]", "--bat
 
 
 def _train_cmd(root: Path, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "cm3d_pipeline.cli", "train", "--logs", str(root / "logs"), "--labels",
+    return [sys.executable, "-m", "cm3d_pipeline.commands.cli", "train", "--logs", str(root / "logs"), "--labels",
             str(root / "labels"), "--targets", "ground_truth_boxes", "--preset", "tiny", "--out", str(out),
             *SMALL_ARGS, *extra]
 

@@ -72,7 +72,7 @@ def _asset_count(base_url: str) -> int:
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
     """The smallest demo: 1 scene x 2 keyframes, box masks (the whole labeling DAG, ~15 s)."""
     _require_browser()
-    from cm3d_pipeline.cli import main
+    from cm3d_pipeline.commands.cli import main
 
     result = Demo(tmp_path_factory.mktemp("ui") / "demo")
     result.dagster_home.mkdir(parents=True)

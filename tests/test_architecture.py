@@ -1,0 +1,88 @@
+"""The layers hold: import-linter's contracts (pyproject.toml) pass, they name every library module,
+and the project's import graph, function-local imports included, has no circle."""
+
+from __future__ import annotations
+
+import pkgutil
+import tomllib
+from pathlib import Path
+
+import grimp
+import pytest
+from importlinter.cli import lint_imports
+
+import cm3d_pipeline
+
+ROOT = Path(__file__).resolve().parents[1]
+UPPER_LAYERS = {"commands", "orchestration", "definitions"}  # cm3d_pipeline's modules that may import Dagster
+
+
+def _contracts() -> list[dict]:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+
+
+def test_import_linter_contracts_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(ROOT)
+    assert lint_imports(config_filename=str(ROOT / "pyproject.toml"), no_cache=True) == 0  # its report says which import broke which contract
+
+
+def test_the_library_contract_names_every_library_module() -> None:
+    """A new top-level module of cm3d_pipeline is either library (listed, so checked) or an upper layer."""
+    library = set(_contracts()[0]["source_modules"])
+    modules = {f"cm3d_pipeline.{m.name}" for m in pkgutil.iter_modules(cm3d_pipeline.__path__) if m.name not in UPPER_LAYERS}
+    assert modules == library
+
+
+def _cycles(graph: grimp.ImportGraph) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    adjacency = {m: sorted(graph.find_modules_directly_imported_by(m)) for m in sorted(graph.modules)}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+    for start in adjacency:
+        if start in index:
+            continue
+        work = [(start, iter(adjacency[start]))]
+        index[start] = low[start] = len(index)
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is None:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[node])
+                if low[node] == index[node]:
+                    component = []
+                    while True:
+                        member = stack.pop()
+                        on_stack.discard(member)
+                        component.append(member)
+                        if member == node:
+                            break
+                    if len(component) > 1:
+                        found.append(sorted(component))
+            elif child not in index:
+                index[child] = low[child] = len(index)
+                stack.append(child)
+                on_stack.add(child)
+                work.append((child, iter(adjacency[child])))
+            elif child in on_stack:
+                low[node] = min(low[node], index[child])
+    return found
+
+
+def test_the_import_graph_has_no_circle() -> None:
+    """grimp reads every import, those inside functions too: none can hide a cycle."""
+    graph = grimp.build_graph("cm3d_pipeline", "assets", "resources", exclude_type_checking_imports=True)
+    assert _cycles(graph) == []
+
+
+def test_the_cycle_finder_finds_a_cycle() -> None:
+    graph = grimp.ImportGraph()
+    for a, b in [("p.a", "p.b"), ("p.b", "p.c"), ("p.c", "p.a"), ("p.c", "p.d")]:
+        graph.add_import(importer=a, imported=b)
+    assert _cycles(graph) == [["p.a", "p.b", "p.c"]]
