@@ -25,11 +25,10 @@ from cm3d_pipeline.orchestration.quiet import quiet_dagster  # noqa: E402
 
 quiet_dagster()
 import dagster as dg  # noqa: E402
-from dagster._core.definitions.data_version import get_input_data_version_tag  # noqa: E402
 
 from assets.partitions import frame_partition_key, register_scene_partitions  # noqa: E402
 from assets.provenance import PROVENANCE_TAG, stage_provenance  # noqa: E402
-from assets.staleness import stale_scenes  # noqa: E402
+from assets.staleness import get_input_data_version_tag, stale_scenes  # noqa: E402
 from cm3d_pipeline.orchestration import definitions as d  # noqa: E402
 
 

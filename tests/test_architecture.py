@@ -86,3 +86,20 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
     for a, b in [("p.a", "p.b"), ("p.b", "p.c"), ("p.c", "p.a"), ("p.c", "p.d")]:
         graph.add_import(importer=a, imported=b)
     assert _cycles(graph) == [["p.a", "p.b", "p.c"]]
+
+
+def test_dagsters_private_modules_are_imported_in_one_documented_place() -> None:
+    """No `dagster._core` / `dagster._utils` import anywhere but tests/dagster_internals.py (which says why)."""
+    import ast
+
+    allowed = ROOT / "tests" / "dagster_internals.py"
+    found = []
+    for folder in ("cm3d_pipeline", "assets", "resources", "bench", "tests"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if path == allowed:
+                continue
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+                found += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names if n.startswith("dagster._")]
+    assert found == []

@@ -68,6 +68,7 @@ def test_lifting_assets_materialize_with_metadata(synth_log: Path, tmp_path: Pat
         assert store_off.read("nms_cuboids", "synth-3d", "000").num_rows == store_off.read("frame_cuboids", "synth-3d", "000").num_rows
 
 
+@pytest.mark.slow
 def test_fusion_calibration_is_fitted_on_held_out_scenes_and_used_by_fusion(tmp_path: Path) -> None:
     from cm3d_pipeline.orchestration import definitions as d
     from cm3d_pipeline.labeling.fusion import load_calibration

@@ -10,6 +10,9 @@ from cm3d_pipeline.labeling.config import LabelingConfig, ablation_configs
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from resources.models import Detector2D, Segmenter
+import pytest
+
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
 
 
 def test_rows_are_cumulative_and_round_trip_as_overrides() -> None:

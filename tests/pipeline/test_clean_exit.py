@@ -21,7 +21,9 @@ from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from tests.conftest import REPO_ROOT
 
-RUNS = 20
+RUNS = 20  # short reader processes (2 s each): the abort showed in 80 of 100
+LABEL_RUNS = 4  # whole `cm3d label` runs (~13 s each) in the default run; `pytest -m soak` runs LABEL_SOAK_RUNS
+LABEL_SOAK_RUNS = 30
 
 # A short process that reads a store's tables, local and remote (fsspec memory://), then exits at once.
 _READER = """
@@ -51,6 +53,7 @@ def _statuses(cmd: list[str], tmp_path: Path, runs: int) -> list[tuple[int, str]
     return out
 
 
+@pytest.mark.slow
 def test_reading_labels_then_exiting_never_aborts(tmp_path: Path) -> None:
     store = LabelStore(tmp_path / "labels")
     rng = np.random.default_rng(0)
@@ -60,12 +63,23 @@ def test_reading_labels_then_exiting_never_aborts(tmp_path: Path) -> None:
     assert [s for s, _ in statuses] == [0] * RUNS, statuses
 
 
-@pytest.mark.slow
-def test_cm3d_label_exits_cleanly_run_after_run(tmp_path: Path) -> None:
+def _label_runs(tmp_path: Path, runs: int) -> None:
     logs = tmp_path / "logs"
     generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=1, image_width=64, image_height=36),
                    seed=0, name="synth-0000")
     cmd = [sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
            "--detector", "oracle", "--segmenter", "box"]
-    statuses = _statuses(cmd, tmp_path, RUNS)
-    assert [s for s, _ in statuses] == [0] * RUNS, statuses
+    statuses = _statuses(cmd, tmp_path, runs)
+    assert [s for s, _ in statuses] == [0] * runs, statuses
+
+
+@pytest.mark.slow
+def test_cm3d_label_exits_cleanly_run_after_run(tmp_path: Path) -> None:
+    """A few whole runs in the default suite (the reader test above catches the cause itself)."""
+    _label_runs(tmp_path, LABEL_RUNS)
+
+
+@pytest.mark.soak
+def test_cm3d_label_exits_cleanly_run_after_run_soak(tmp_path: Path) -> None:
+    """Enough whole runs to catch a one-in-ten abort with probability > 0.95 (on demand: pytest -m soak)."""
+    _label_runs(tmp_path, LABEL_SOAK_RUNS)

@@ -12,6 +12,8 @@ import pytest
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
+
 REPO = Path(__file__).resolve().parents[2]
 FRAME_SELECTION = "tag:cm3d/frame_stage"  # docs/pipeline.md
 

@@ -41,6 +41,7 @@ def test_definitions_load() -> None:
             "detector_eval_job"} <= {j.name for j in repo.get_all_jobs()}
 
 
+@pytest.mark.slow
 def test_run_scenes_stores_one_file_per_frame(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
     labels = tmp_path / "labels"
     results = run_scenes(instance, logs, labels)
@@ -56,6 +57,7 @@ def test_run_scenes_stores_one_file_per_frame(logs: Path, tmp_path: Path, instan
     assert str(frame_partition_key("tiny-b", 1)) in mats and "001|tiny-b" in mats
 
 
+@pytest.mark.slow
 def test_frame_a_scene_does_not_have_fails_clearly(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
     labels = tmp_path / "labels"
     run_scenes(instance, logs, labels, scenes=["tiny-a", "tiny-b"])

@@ -8,6 +8,9 @@ import dagster as dg
 
 from cm3d_pipeline.commands.cli import main
 from cm3d_pipeline.labelstore import LabelStore
+import pytest
+
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
 
 
 def test_demo_end_to_end_twice(tmp_path: Path, capsys, monkeypatch) -> None:

@@ -22,6 +22,8 @@ from resources.sensor_logs import SensorLogStore
 from cm3d_pipeline.synth.faults import corrupt_jpeg
 from tests.tiny_logs import write_tiny_log
 
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 FRAME_ASSETS = ("camera_detections", "camera_masks", "lidar_sweeps", "frame_cuboids", "nms_cuboids", "bev_boxes",
                 "fused_pseudo_labels")

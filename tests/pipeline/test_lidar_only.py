@@ -20,6 +20,8 @@ from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from cm3d_pipeline.synth.faults import corrupt_jpeg
 
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
+
 REPO = Path(__file__).resolve().parents[2]
 LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 BROKEN = "aaa-broken"  # sorts first: its failure must not stop the scene after it

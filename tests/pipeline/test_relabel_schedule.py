@@ -16,6 +16,8 @@ from cm3d_pipeline.synth import SynthConfig, generate_scene
 from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
 
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
+
 SCENES = ("synth-0000", "synth-0001")
 MODELS = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backend="box")}
 
@@ -173,9 +175,8 @@ def test_after_cm3d_demo_the_code_location_sees_nothing_stale_until_a_stage_chan
 
 def test_the_version_tags_read_are_dagsters_own() -> None:
     """assets.staleness names Dagster's materialization tags itself (no private import at run time)."""
-    from dagster._core.definitions import data_version as dagster_tags
-
     from assets import staleness
+    from tests.dagster_internals import dagster_tags
 
     key = dg.AssetKey(["frame_cuboids"])
     assert (staleness.CODE_VERSION_TAG, staleness.DATA_VERSION_TAG) == (dagster_tags.CODE_VERSION_TAG, dagster_tags.DATA_VERSION_TAG)

@@ -11,6 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from tests.soak.fault_soak import EXPECTED, expected_outcome, run_soak
+import pytest
+
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
 
 
 def test_damaged_logs_are_reported_once_and_good_ones_survive_kills_and_races(tmp_path: Path) -> None:

@@ -13,6 +13,8 @@ import pytest
 from cm3d_pipeline.commands import cli
 from cm3d_pipeline.sensors.reader import SceneLog
 
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
+
 REPO = Path(__file__).resolve().parents[2]
 SMALL_RANGE = "grid.point_range_m=[-25.6,-25.6,-5,25.6,25.6,3]"
 

@@ -12,17 +12,18 @@ from pathlib import Path
 
 import dagster as dg
 import pytest
-from dagster._core.definitions.data_version import StaleStatus
-from dagster._utils.test.data_versions import get_stale_status_resolver
 
 from assets.training import CHAIN_TAG, build_training_graph, training_chain_sensor
 from cm3d_pipeline.orchestration import definitions as d
+from tests.dagster_internals import StaleStatus, stale_status
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.orchestration.local_runs import run_scenes, run_training_chain
 from cm3d_pipeline.synth import SynthConfig, generate_scenes
 from cm3d_pipeline.training.checkpoint import read_checkpoint
 from resources.models import Detector2D, Segmenter
 from resources.training import DetectorTraining
+
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
 
 BUDGETS = ("20pct", "100pct")
 SMALL = json.dumps({"grid.point_range_m": [-25.6, -25.6, -5, 25.6, 25.6, 3], "optim.batch_size": 1})
@@ -104,7 +105,7 @@ def test_changed_pseudo_labels_of_one_frame_mark_everything_below_stale(world: d
     assets = d.LABELING_ASSETS + graph.assets
 
     def status(name: str, partition: str | None = None) -> StaleStatus:
-        return get_stale_status_resolver(instance, assets).get_status(dg.AssetKey(name), partition)
+        return stale_status(instance, assets, dg.AssetKey(name), partition)
 
     assert status("pretrained_detector") == StaleStatus.FRESH and status("finetuned_detector", "20pct") == StaleStatus.FRESH
     # re-label one frame: one box fewer, a new materialization with a new data version

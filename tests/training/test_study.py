@@ -9,6 +9,8 @@ import pytest
 
 from cm3d_pipeline.commands import cli
 
+pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
+
 
 def _rows(doc: dict) -> dict:
     return {(r["budget_pct"], r["init"], r["round"]): r for r in doc["rows"]}

@@ -45,6 +45,7 @@ def _signals_default() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+@pytest.mark.slow
 def test_one_batch_overfit_recovers_the_boxes(train_root: Path) -> None:
     # momentum 1: evaluation-mode BatchNorm uses the statistics of the one batch it saw
     config = tiny(**SMALL, **{"model.batchnorm_momentum": 1.0})
@@ -131,6 +132,7 @@ def test_run_folder_of_another_run_is_refused(train_root: Path, tmp_path: Path) 
         train_detector(config.with_overrides(**{"optim.lr_max": 1e-4}), data, tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_resume_after_a_crash_equals_an_uninterrupted_run(train_root: Path, tmp_path: Path) -> None:
     extra = ["--epochs", "4"]
     subprocess.run(_train_cmd(train_root, tmp_path / "whole", *extra), check=True, env=_env(), capture_output=True)
@@ -156,6 +158,7 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(train_root: Path, tmp_
     assert not list(crashed.glob(".*.partial"))
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_follow_the_single_process_loss_curve(train_root: Path, tmp_path: Path) -> None:
     extra = ["--epochs", "2", "--lr", "3e-4", "--copy-paste", "off"]
     subprocess.run(_train_cmd(train_root, tmp_path / "one", *extra), check=True, env=_env(), capture_output=True)
@@ -172,6 +175,7 @@ def test_two_gloo_processes_follow_the_single_process_loss_curve(train_root: Pat
     assert curve_two == pytest.approx(curve_one, rel=2e-3)  # float sums in another order drift only slowly
 
 
+@pytest.mark.slow
 def test_train_model_under_torchrun_publishes_the_checkpoint(train_root: Path, tmp_path: Path) -> None:
     """The model stages' nproc > 1 path: cm3d train under torchrun (2 gloo processes), then the record."""
     from cm3d_pipeline.training.frames import FrameRef
