@@ -25,7 +25,8 @@ from collections.abc import Callable
 
 import dagster as dg
 
-from assets.partitions import FRAME_KEYS, SCENES, AssetJob, missing_frame_keys, scene_frame_range_tags
+from assets.partitions import FRAME_KEYS, SCENES, AssetJob, missing_frame_keys
+from assets.run_order import FRAMES_JOB, INGEST_JOB, ROLLUP_JOB, step_request
 from assets.scenes import LOG_VERSIONS
 from cm3d_pipeline.errors import Cm3dError, IncompleteLogError
 from cm3d_pipeline.scenes import SCENE_NAME_RULE, changed_logs, frame_key
@@ -124,7 +125,7 @@ def build_scene_log_sensor(ingest_job: AssetJob, minimum_interval_seconds: int =
             seen[log_file.scene] = log_file.version
             if log_file.scene not in known:
                 new_scenes.append(log_file.scene)
-            run_requests.append(dg.RunRequest(partition_key=log_file.scene, run_key=f"{log_file.scene}@{log_file.version}"))
+            run_requests.append(step_request(INGEST_JOB, log_file.scene, run_key=f"{log_file.scene}@{log_file.version}"))
         existing_frames = context.instance.get_dynamic_partitions(FRAME_KEYS.name)
         frames = missing_frame_keys(existing_frames, max(frame_counts.values(), default=0))
         requests = []
@@ -183,7 +184,7 @@ def build_scene_frames_sensor(frames_job: AssetJob, minimum_interval_seconds: in
                 continue
             if _labeled_since(context.instance, scene, record.storage_id, dg.AssetKey(last_frame_asset)):
                 continue
-            requests.append(dg.RunRequest(run_key=f"{scene}@{record.storage_id}", tags=scene_frame_range_tags(scene, num_frames)))
+            requests.append(step_request(FRAMES_JOB, scene, num_frames, run_key=f"{scene}@{record.storage_id}"))
         return dg.SensorResult(run_requests=requests, cursor=str(after) if after is not None else None,
                                skip_reason=None if requests else "no new scene_manifest materializations")
 
@@ -200,7 +201,7 @@ def build_scene_rollup_sensor(frames_job: AssetJob, rollup_job: AssetJob) -> dg.
         if not start:
             return dg.SkipReason("frames run without a partition tag")
         scene, _ = split_partition_key(start)
-        return dg.RunRequest(partition_key=scene, run_key=f"{scene}@{context.dagster_run.run_id}")
+        return step_request(ROLLUP_JOB, scene, run_key=f"{scene}@{context.dagster_run.run_id}")
 
     return scene_rollup_sensor
 

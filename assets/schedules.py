@@ -14,7 +14,8 @@ from typing import Any
 
 import dagster as dg
 
-from assets.partitions import AssetJob, scene_frame_range_tags
+from assets.partitions import AssetJob
+from assets.run_order import FRAMES_JOB, step_request
 from assets.staleness import downstream_closure, scene_of_run, stale_scenes
 
 IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
@@ -53,10 +54,10 @@ def build_relabel_schedule(frames_job: AssetJob, frame_assets: list[dg.AssetsDef
         requests = []
         for item in stale[:max_scenes_per_tick]:
             context.log.info(f"relabel {item.scene}: {item.summary()}")
-            requests.append(dg.RunRequest(
+            requests.append(step_request(
+                FRAMES_JOB, item.scene, counts[item.scene],
                 run_key=f"relabel:{item.scene}:{tick}",  # unique per tick: a failed run is retried at the next one
-                tags={**scene_frame_range_tags(item.scene, counts[item.scene]), RELABEL_TAG: item.scene},
-                asset_selection=downstream_closure(frame_assets, item.assets)))
+                tags={RELABEL_TAG: item.scene}, asset_selection=downstream_closure(frame_assets, item.assets)))
         if len(stale) > max_scenes_per_tick:
             context.log.info(f"{len(stale) - max_scenes_per_tick} more stale scenes wait for the next tick")
         return requests

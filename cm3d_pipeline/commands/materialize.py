@@ -25,7 +25,8 @@ def run(args: argparse.Namespace) -> int:
     import dagster as dg
 
     from assets.checks import ASSET_CHECKS
-    from assets.partitions import FRAMES, SCENES, register_scene_partitions, scene_frame_range_tags
+    from assets.partitions import FRAMES, SCENES, register_scene_partitions
+    from assets.run_order import frames_target, scene_target
     from cm3d_pipeline.orchestration import definitions as d
     from cm3d_pipeline.orchestration.quiet import instance_home
     from cm3d_pipeline.scenes import select_scenes
@@ -56,12 +57,12 @@ def run(args: argparse.Namespace) -> int:
     with dg.DagsterInstance.get() as instance:  # disposed on return: no storage work left at exit
         register_scene_partitions(instance, counts)
         for scene in scenes:
-            if scene_level:
-                dg.materialize(everything, selection=scene_level, instance=instance, resources=resources, partition_key=scene,
-                               run_config=quiet)
+            if scene_level:  # as the ingest and rollup steps address a scene, then as the frames step (assets.run_order)
+                dg.materialize(everything, selection=scene_level, instance=instance, resources=resources, run_config=quiet,
+                               **scene_target(scene))
             if per_frame:
-                dg.materialize(everything, selection=per_frame, instance=instance, resources=resources,
-                               tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet)
+                dg.materialize(everything, selection=per_frame, instance=instance, resources=resources, run_config=quiet,
+                               **frames_target(scene, counts[scene]))
             print(f"{scene}: materialized {', '.join(a.key.path[-1] for a in scene_level + per_frame) or 'nothing'} "
                   f"over {counts[scene]} keyframes")
     if others:

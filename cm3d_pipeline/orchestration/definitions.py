@@ -25,6 +25,7 @@ import dagster as dg  # noqa: E402
 
 from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes  # noqa: E402
 from assets.checks import ASSET_CHECKS  # noqa: E402
+from assets.run_order import FRAMES_JOB, INGEST_JOB, ROLLUP_JOB, SUMMARY_JOB  # noqa: E402
 from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor, incomplete_timeout_s  # noqa: E402
 from assets.schedules import build_relabel_schedule, build_training_schedule  # noqa: E402
 from assets.training import TrainingGraph, build_training_graph, training_chain_sensor  # noqa: E402
@@ -45,16 +46,18 @@ LABELING_ASSETS = SCENE_ASSETS + FRAME_ASSETS + ROLLUP_ASSETS + SUMMARY_ASSETS +
 TRAINING = build_training_graph()
 ALL_ASSETS = LABELING_ASSETS + TRAINING.assets
 
-ingest_job = dg.define_asset_job("ingest_job", selection=dg.AssetSelection.assets(*SCENE_ASSETS),
+ingest_job = dg.define_asset_job(INGEST_JOB, selection=dg.AssetSelection.assets(*SCENE_ASSETS),
                                  description="Per scene: read the log's summary into scene_manifest.")
-frames_job = dg.define_asset_job("frames_job", selection=dg.AssetSelection.assets(*FRAME_ASSETS),
+frames_job = dg.define_asset_job(FRAMES_JOB, selection=dg.AssetSelection.assets(*FRAME_ASSETS),
                                  description="Per scene: every per-frame stage over all keyframes, in one run.")
-rollup_job = dg.define_asset_job("scene_rollup_job", selection=dg.AssetSelection.assets(*ROLLUP_ASSETS),
+rollup_job = dg.define_asset_job(ROLLUP_JOB, selection=dg.AssetSelection.assets(*ROLLUP_ASSETS),
                                  description="Per scene: ground truth, pseudo-label metrics and exports gathered from its frames.")
 ablation_job = dg.define_asset_job("ablation_job", selection=dg.AssetSelection.assets(*ABLATION_ASSETS),
                                    description="The refinement ablation table, read from the rows `cm3d ablation` ran.")
-summary_job = dg.define_asset_job("summary_job", selection=dg.AssetSelection.assets(*SUMMARY_ASSETS),
+summary_job = dg.define_asset_job(SUMMARY_JOB, selection=dg.AssetSelection.assets(*SUMMARY_ASSETS),
                                   description="Pseudo-label metrics over every scene with ground truth.")
+# What each step of assets.run_order materializes (the local runs run these selections in order).
+STEP_ASSETS = {INGEST_JOB: SCENE_ASSETS, FRAMES_JOB: FRAME_ASSETS, ROLLUP_JOB: ROLLUP_ASSETS, SUMMARY_JOB: SUMMARY_ASSETS}
 
 
 def build_resources(

@@ -1,8 +1,8 @@
 """Run the labeling DAG for given scenes in this process, through Dagster (demo, ablation, tests).
 
-It does what the sensors do on a deployment, in order: register the scene and frame
-partitions, then per scene one ingest run, one run over all its frames and one rollup run, and
-finally one summary run over all scenes.
+It does what the sensors do on a deployment, in the order of assets.run_order: register the
+scene and frame partitions, then per scene one ingest run, one run over all its frames and one
+rollup run, and finally one summary run over all scenes.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from typing import Any, Callable
 import dagster as dg
 
 from assets.checks import ASSET_CHECKS
-from assets.partitions import register_scene_partitions, scene_frame_range_tags
+from assets.partitions import register_scene_partitions
+from assets.run_order import ROLLUP_JOB, SUMMARY_JOB, scene_requests
 from assets.training import stage_run_requests
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.orchestration import definitions as d
@@ -116,9 +117,10 @@ def run_scenes(
         run_ids: list[str] = []
         error = None
         try:
-            run_ids.append(materialize(d.SCENE_ASSETS, partition_key=scene, run_config=quiet).run_id)
-            run_ids.append(materialize(d.FRAME_ASSETS, tags=scene_frame_range_tags(scene, counts[scene]), run_config=quiet).run_id)
-            run_ids.append(materialize(d.ROLLUP_ASSETS, partition_key=scene, run_config=rollup_config).run_id)
+            for request in scene_requests(scene, counts[scene]):  # the order the sensors launch them in
+                config = rollup_config if request.job_name == ROLLUP_JOB else quiet
+                run_ids.append(materialize(d.STEP_ASSETS[request.job_name], partition_key=request.partition_key,
+                                           tags=request.tags, run_config=config).run_id)
         except Exception as exc:  # a stage's error, wrapped by Dagster
             if not keep_going:
                 raise
@@ -126,7 +128,7 @@ def run_scenes(
             logger.error("scene %s: not labeled: %s", scene, error)
         results.append(SceneRunResult(scene, counts[scene], tuple(run_ids), time.perf_counter() - start, error=error))
     if not any(r.error for r in results):
-        materialize(d.SUMMARY_ASSETS, run_config=quiet)
+        materialize(d.STEP_ASSETS[SUMMARY_JOB], run_config=quiet)
     return sorted(results, key=lambda r: chosen.index(r.scene))
 
 
