@@ -11,7 +11,7 @@ re-trained teacher marks its predictions stale; model runs share the "gpu" pool.
 
 import base64
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 import dagster as dg
 import pyarrow as pa
@@ -46,17 +46,18 @@ class SplitRunConfig(dg.Config):
 
 
 class ModelRunConfig(dg.Config):
-    """One model stage's schedule on top of the shared DetectorTraining settings (0 / "" = keep)."""
+    """One model stage's schedule on top of the shared DetectorTraining settings (a field left out keeps it)."""
 
-    epochs: int = 0
-    min_steps: int = -1
-    lr_max: float = 0.0
-    copy_paste: str = ""  # "on", "off", "" = the stage's default (off for pseudo-labels, on for ground truth)
+    epochs: Optional[int] = None
+    min_steps: Optional[int] = None
+    lr_max: Optional[float] = None
+    copy_paste: Optional[bool] = None  # None: the stage's default (off for pseudo-labels, on for ground truth)
 
     def overrides(self, copy_paste_default: bool) -> dict[str, Any]:
-        paste = {"on": True, "off": False}.get(self.copy_paste, copy_paste_default)
-        return {"optim.epochs": self.epochs or None, "optim.min_steps": self.min_steps if self.min_steps >= 0 else None,
-                "optim.lr_max": self.lr_max or None, "augment.copy_paste": paste}
+        """The dotted TrainingConfig overrides of this stage (None values keep the shared settings)."""
+        paste = copy_paste_default if self.copy_paste is None else self.copy_paste
+        return {"optim.epochs": self.epochs, "optim.min_steps": self.min_steps, "optim.lr_max": self.lr_max,
+                "augment.copy_paste": paste}
 
 
 class SelfTrainingRunConfig(dg.Config):
