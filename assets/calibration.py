@@ -7,7 +7,7 @@ import dagster as dg
 from cm3d_pipeline.failures import FrameFailure
 from cm3d_pipeline.labeling.calibration_fit import fit_on_frames
 from cm3d_pipeline.labelstore import LabelStore
-from resources.label_store import LabelStoreIOManager
+from resources.label_store import LabelStoreRoot
 
 
 class CalibrationConfig(dg.Config):
@@ -19,7 +19,7 @@ class CalibrationConfig(dg.Config):
 
 @dg.asset(deps=["bev_boxes", "ground_truth_boxes"], code_version="1", group_name="labeling_3d")
 def fusion_calibration(
-    context: dg.AssetExecutionContext, config: CalibrationConfig, io_manager: dg.ResourceParam[LabelStoreIOManager]
+    context: dg.AssetExecutionContext, config: CalibrationConfig, label_store: LabelStoreRoot
 ) -> dict:
     """Score calibration of the LiDAR-only boxes (JSON `cm3d.score_calibration`, versioned).
 
@@ -28,7 +28,7 @@ def fusion_calibration(
     """
     if not config.held_out_scenes:
         raise dg.Failure("name the held-out scenes (with ground truth, not used for evaluation) in held_out_scenes")
-    store: LabelStore = io_manager.store
+    store: LabelStore = label_store.store
     pairs = []
     for scene in config.held_out_scenes:
         frames = store.frames("bev_boxes", scene)

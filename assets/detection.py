@@ -23,7 +23,7 @@ from cm3d_pipeline.scenes import frame_key
 from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
 from resources.sensor_logs import SensorLogStore
-from resources.training import LabelStoreRoot
+from resources.label_store import LabelStoreRoot
 
 ORACLE_NOTE = "ORACLE: boxes are projected ground truth (ablation / synthetic demo), not detector output"
 

@@ -31,7 +31,7 @@ from cm3d_pipeline.labeling.tracks import refine_log_scene
 from resources.labeling import LabelingSettings
 from resources.models import Segmenter
 from resources.sensor_logs import SensorLogStore
-from resources.training import LabelStoreRoot
+from resources.label_store import LabelStoreRoot
 
 GROUP = "labeling_3d"
 

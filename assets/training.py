@@ -27,7 +27,8 @@ from cm3d_pipeline.training.stages import (
     GROUND_TRUTH, PSEUDO_LABELS, evaluation_rows, self_training_frame, split_scenes, teacher_predictions, train_stage,
 )
 from resources.sensor_logs import SensorLogStore
-from resources.training import DetectorTraining, LabelStoreRoot
+from resources.label_store import LabelStoreRoot
+from resources.training import DetectorTraining
 
 GROUP = "training"
 CHAIN_TAG = "cm3d/training_chain"

@@ -28,14 +28,30 @@ def split_partition_key(partition_key: str | dg.MultiPartitionKey) -> tuple[str,
     return partition_key, None
 
 
-class LabelStoreIOManager(dg.ConfigurableIOManager):
-    """Stores asset values in the label store (default root: $CM3D_HOME/labels)."""
+class LabelStoreRoot(dg.ConfigurableResource):
+    """The label store's root (default $CM3D_HOME/labels): its one owner. The IO manager holds this
+    resource, and the stages that read many frames directly take it as `label_store`."""
 
     root: str = ""
 
     @property
+    def path(self) -> str:
+        return str(paths.label_dir(self.root or None))
+
+    @property
     def store(self) -> LabelStore:
-        return LabelStore(paths.label_dir(self.root or None))
+        return LabelStore(self.path)
+
+
+class LabelStoreIOManager(dg.ConfigurableIOManager):
+    """Stores asset values in the label store of `label_store` (the same LabelStoreRoot resource the
+    stages take, so one run cannot read and write two roots)."""
+
+    label_store: LabelStoreRoot
+
+    @property
+    def store(self) -> LabelStore:
+        return self.label_store.store
 
     def _asset_name(self, context: dg.InputContext | dg.OutputContext) -> str:
         return "/".join(context.asset_key.path)

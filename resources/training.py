@@ -11,8 +11,6 @@ import json
 import dagster as dg
 from pydantic import PrivateAttr
 
-from cm3d_pipeline import paths
-from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.training.config import TrainingConfig
 
 
@@ -44,20 +42,3 @@ class DetectorTraining(dg.ConfigurableResource):
         """The shared config with one stage's dotted overrides (None values keep the shared ones)."""
         base = self._config if self._config is not None else self.base_config()
         return base.with_overrides(**{k: v for k, v in stage.items() if v is not None})
-
-
-class LabelStoreRoot(dg.ConfigurableResource):
-    """The label store's root for stages that read many frames directly (default $CM3D_HOME/labels).
-
-    `build_resources` gives it the same root as the IO manager.
-    """
-
-    root: str = ""
-
-    @property
-    def path(self) -> str:
-        return str(paths.label_dir(self.root or None))
-
-    @property
-    def store(self) -> LabelStore:
-        return LabelStore(self.path)

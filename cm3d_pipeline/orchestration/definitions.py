@@ -66,12 +66,13 @@ def build_resources(
 ) -> dict[str, object]:
     """The resource dict; empty paths mean the $CM3D_HOME defaults, None models the offline defaults.
 
-    The IO manager and the label_store resource share one root, given here once.
+    The IO manager holds the label_store resource itself: one root, one owner.
     """
+    label_store = LabelStoreRoot(root=label_root)
     return {
         "sensor_logs": SensorLogStore(log_dir=log_dir),
-        "io_manager": LabelStoreIOManager(root=label_root),
-        "label_store": LabelStoreRoot(root=label_root),
+        "io_manager": LabelStoreIOManager(label_store=label_store),
+        "label_store": label_store,
         "detector": detector or Detector2D(),
         "segmenter": segmenter or Segmenter(),
         "detector_training": training or DetectorTraining(),

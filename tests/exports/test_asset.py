@@ -15,7 +15,7 @@ from assets.partitions import FRAME_BACKFILL, FRAMES, register_scene_partitions,
 from assets.scenes import scene_manifest
 from cm3d_pipeline.exports.foxglove import read_pseudo_labels
 from cm3d_pipeline.labelstore import LabelStore
-from resources import LabelStoreIOManager, SensorLogStore
+from resources import LabelStoreIOManager, LabelStoreRoot, SensorLogStore
 from tests.exports._helpers import noisy_boxes
 
 SCENE = "synth-0000"
@@ -37,7 +37,7 @@ def pipeline(synth_log: Path, tmp_path: Path):
     with dg.instance_for_test() as instance:
         register_scene_partitions(instance, {SCENE: 2})
         resources = {"sensor_logs": SensorLogStore(log_dir=str(synth_log.parent)),
-                     "io_manager": LabelStoreIOManager(root=str(tmp_path / "labels"))}
+                     "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(tmp_path / "labels")))}
         dg.materialize(ALL, selection=[scene_manifest], instance=instance, resources=resources, partition_key=SCENE)
         dg.materialize(ALL, selection=FRAME_STAGE, instance=instance, resources=resources, tags=scene_frame_range_tags(SCENE, 2))
         dg.materialize(ALL, selection=[scene_ground_truth], instance=instance, resources=resources, partition_key=SCENE)

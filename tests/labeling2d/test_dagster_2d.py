@@ -30,7 +30,7 @@ def nusc_logs(nusc_log: Path) -> Path:
 def _materialize(logs: Path, labels: Path, detector: Detector2D, segmenter: Segmenter) -> dg.ExecuteInProcessResult:
     with dg.instance_for_test() as instance:
         register_scene_partitions(instance, {SCENE: 1})
-        resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+        resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(labels))),
                      "label_store": LabelStoreRoot(root=str(labels)), "detector": detector, "segmenter": segmenter,
                      "labeling": LabelingSettings()}
         dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key=SCENE)
@@ -82,7 +82,7 @@ def test_oracle_on_a_synthetic_scene_covers_every_frame_and_camera(tmp_path: Pat
                          seed=1, name="synth-0001")
     with dg.instance_for_test() as instance:
         register_scene_partitions(instance, {"synth-0001": 2})
-        resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+        resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(labels))),
                      "label_store": LabelStoreRoot(root=str(labels)),
                      "detector": Detector2D(backend="oracle", oracle_noise=0.05, oracle_seed=1),
                      "segmenter": Segmenter(grabcut_crop_px=64), "labeling": LabelingSettings()}
@@ -130,7 +130,7 @@ def test_the_labeling_setting_synonym_prompts_decides_the_prompts_a_prompted_det
         labels = tmp_path / f"labels-{synonyms}"
         with dg.instance_for_test() as instance:
             register_scene_partitions(instance, {"synth-0001": 1})
-            resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+            resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(labels))),
                          "label_store": LabelStoreRoot(root=str(labels)), "detector": Detector2D(backend="owlv2", weights="unused"),
                          "labeling": LabelingSettings.from_overrides({"synonym_prompts": synonyms})}
             dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-0001")

@@ -32,7 +32,7 @@ def camera_masks(context: dg.AssetExecutionContext, sensor_logs: SensorLogStore,
 
 
 def _run(logs: Path, labels: Path, instance: dg.DagsterInstance, overrides: dict) -> dg.ExecuteInProcessResult:
-    resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+    resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(labels))),
                  "label_store": LabelStoreRoot(root=str(labels)), "labeling": LabelingSettings.from_overrides(overrides),
                  "segmenter": Segmenter(backend="box")}  # bev_boxes takes it for bev.backend "sam" only
     register_scene_partitions(instance, {"synth-3d": 2})

@@ -212,7 +212,7 @@ def test_mask_nms_matches_the_full_iou_matrix() -> None:
 
 def _resources(logs: Path, labels: Path, segmenter: Segmenter) -> dict[str, object]:
     overrides = {"bev.backend": "sam", **{f"bev.{k}": v for k, v in {**SMALL_BEV, **OPEN_FILTERS}.items()}}
-    return {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(root=str(labels)),
+    return {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(labels))),
             "label_store": LabelStoreRoot(root=str(labels)), "labeling": LabelingSettings.from_overrides(overrides),
             "segmenter": segmenter}
 

@@ -10,6 +10,7 @@ import pytest
 
 from assets.partitions import FRAME_KEYS, SCENES, frame_partition_key, register_scene_partitions
 from cm3d_pipeline.orchestration import definitions as d
+from resources.sensor_logs import SensorLogStore
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.orchestration.local_runs import run_scenes
 from tests.tiny_logs import write_tiny_log
@@ -80,7 +81,7 @@ def test_rollup_refuses_incomplete_frames(logs: Path, tmp_path: Path, instance: 
 
 def _tick(sensor: dg.SensorDefinition, instance: dg.DagsterInstance, cursor: str | None, logs: Path) -> dg.SensorResult:
     """Call the sensor function and apply its partition requests, as the daemon would."""
-    ctx = dg.build_sensor_context(instance=instance, cursor=cursor, resources=d.build_resources(log_dir=str(logs)))
+    ctx = dg.build_sensor_context(instance=instance, cursor=cursor, resources={"sensor_logs": SensorLogStore(log_dir=str(logs))})
     result = sensor(ctx)
     for request in result.dynamic_partitions_requests or []:
         instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))

@@ -35,7 +35,7 @@ def test_demo_end_to_end_twice(tmp_path: Path, capsys, monkeypatch) -> None:
 
     monkeypatch.setenv("CM3D_HOME", str(out))
     defs = d.code_location()
-    resources = d.build_resources(log_dir=str(out / "logs"))
+    resources = {"sensor_logs": d.build_resources(log_dir=str(out / "logs"))["sensor_logs"]}  # what the sensors read
     for name in ("scene_log_sensor", "scene_frames_sensor"):
         result = defs.get_sensor_def(name)(dg.build_sensor_context(instance=instance, resources=resources))
         assert not result.run_requests, (name, [r.partition_key or r.tags for r in result.run_requests])

@@ -148,7 +148,8 @@ def _tick(soak: Soak, sensor_name: str, cursor: str | None) -> Any:
 
     from cm3d_pipeline.orchestration import definitions as d
 
-    ctx = dg.build_sensor_context(instance=soak.instance, cursor=cursor, resources=resources(soak.root))
+    # the sensors read only the log store (direct invocation cannot set up the IO manager's nested resource)
+    ctx = dg.build_sensor_context(instance=soak.instance, cursor=cursor, resources={"sensor_logs": resources(soak.root)["sensor_logs"]})
     result = d.code_location().get_sensor_def(sensor_name)(ctx)
     for request in result.dynamic_partitions_requests or []:  # what the daemon applies before launching
         soak.instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))
