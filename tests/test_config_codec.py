@@ -55,6 +55,16 @@ def test_every_shipped_config_round_trips() -> None:
         assert type(config).from_dict(json.loads(json.dumps(config.to_dict()))) == config
 
 
+def test_a_value_of_the_wrong_shape_names_its_field() -> None:
+    for dotted, words in [({"inner.names": 3}, "toy config inner.names=3: must be a list"),
+                          ({"per_class": 5}, "toy config per_class=5: must be an object"),
+                          ({"inner": {"pair": [1, 2, 3]}}, "toy config inner.pair=[1, 2, 3]: must have 2 values"),
+                          ({"nope.deeper": 1}, "toy config nope.deeper=1: unknown field")]:
+        with pytest.raises(_Error) as info:
+            config_codec.with_overrides(_Outer(), _Error, **dotted)
+        assert str(info.value) == words
+
+
 def test_dotted_overrides_reach_any_depth_and_keep_the_rest() -> None:
     toy = config_codec.with_overrides(_Outer(), _Error, **{"inner.pair": [3, 4], "maybe": 0.5})
     assert toy.inner.pair == (3, 4) and toy.maybe == 0.5 and toy.inner.names == ("a", "b")

@@ -143,6 +143,18 @@ def sync_batchnorm(model: nn.Module, device: torch.device) -> nn.Module:
     return model
 
 
+def write_job(config: TrainingConfig, frames: Sequence[FrameRef], *, log_dir: str | Path, label_root: str | Path,
+              targets: str, run_dir: str | Path, init: str | Path | None, device: str, restart: bool = False) -> Path:
+    """Write the job a torchrun worker reads (`<run_dir>/../.<name>.inputs/job.json`); returns its folder."""
+    run_dir = Path(run_dir)
+    job_dir = run_dir.parent / f".{run_dir.name}.inputs"
+    atomic_write_json(job_dir / JOB_FILE, {
+        "config": config.to_dict(), "frames": frames_to_json(frames), "log_dir": str(log_dir), "label_root": str(label_root),
+        "targets": targets, "run_dir": str(run_dir), "init": str(init) if init is not None else None, "device": device,
+        "restart": restart})
+    return job_dir
+
+
 def train_under_torchrun(
     config: TrainingConfig, frames: Sequence[FrameRef], *, log_dir: str | Path, label_root: str | Path, targets: str,
     run_dir: str | Path, init: str | Path | None, device: str, nproc: int, restart: bool = False,
@@ -161,11 +173,8 @@ def train_under_torchrun(
         TrainingDataError: torchrun or a worker failed; the message ends with the last lines it printed.
     """
     run_dir = Path(run_dir)
-    job_dir = run_dir.parent / f".{run_dir.name}.inputs"
-    atomic_write_json(job_dir / JOB_FILE, {
-        "config": config.to_dict(), "frames": frames_to_json(frames), "log_dir": str(log_dir), "label_root": str(label_root),
-        "targets": targets, "run_dir": str(run_dir), "init": str(init) if init is not None else None, "device": device,
-        "restart": restart})
+    job_dir = write_job(config, frames, log_dir=log_dir, label_root=label_root, targets=targets, run_dir=run_dir, init=init,
+                        device=device, restart=restart)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
            "-m", WORKER_MODULE, str(job_dir)]
     logger.info("training %s under torchrun with %d processes into %s", targets, nproc, run_dir)

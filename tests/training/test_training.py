@@ -189,3 +189,22 @@ def test_train_model_under_torchrun_publishes_the_checkpoint(train_root: Path, t
     assert record["frames"] == {"synth-0000": [0, 1, 2], "synth-0001": [0]}
     assert Path(record["checkpoint"]) == tmp_path / "ckpts" / f"{record['sha256']}.pt"
     assert read_checkpoint(record["checkpoint"])["epoch"] == 1
+
+
+def test_the_torchrun_worker_trains_the_job_it_is_given(train_root: Path, tmp_path: Path, capsys) -> None:
+    """What each torchrun process runs, here alone in this process: the job file's config on its frames."""
+    from cm3d_pipeline.training import torchrun_worker
+    from cm3d_pipeline.training.distributed import write_job
+    from cm3d_pipeline.training.frames import FrameRef
+
+    config = tiny(**SMALL, **{"optim.epochs": 1})
+    frames = [FrameRef("synth-0000", 0), FrameRef("synth-0001", 0)]
+    job = write_job(config, frames, log_dir=train_root / "logs", label_root=train_root / "labels", targets="ground_truth_boxes",
+                    run_dir=tmp_path / "run", init=None, device="cpu")
+    assert torchrun_worker.main([str(job)]) == 0
+    summary = json.loads((tmp_path / "run" / "train.json").read_text())
+    assert summary["frames"] == {"synth-0000": [0], "synth-0001": [0]} and summary["epochs_done"] == 1
+    bad = write_job(config, frames, log_dir=train_root / "logs", label_root=train_root / "labels", targets="no_such_asset",
+                    run_dir=tmp_path / "bad", init=None, device="cpu")
+    assert torchrun_worker.main([str(bad)]) == 2 and "no_such_asset" in capsys.readouterr().err
+    assert torchrun_worker.main([]) == 2
