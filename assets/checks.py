@@ -29,10 +29,9 @@ from cm3d_pipeline.labeling import checks
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.scenes import frame_index
-from resources.label_store import split_partition_key
+from resources.label_store import LabelStoreRoot, split_partition_key
 from resources.labeling import LabelingSettings
 from resources.sensor_logs import SensorLogStore
-from resources.label_store import LabelStoreRoot
 
 MAX_RANGE_M = 150.0  # every importer's LiDAR range is below this (nuScenes 70-100 m, AV2 ~200 m labelled to 150 m)
 MAX_GRADE = 0.05  # ground height may change by 5 % of the distance from the ego (hills; AV2's city frame)

@@ -20,10 +20,10 @@ from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
 from cm3d_pipeline.labeling.overlay import counts, markdown_image, overlay_camera, overlay_image, png_bytes, thumbnail
 from cm3d_pipeline.labeling.segmenters import segment_frame_detections
 from cm3d_pipeline.scenes import frame_key
+from resources.label_store import LabelStoreRoot
 from resources.labeling import LabelingSettings
 from resources.models import Detector2D, Segmenter
 from resources.sensor_logs import SensorLogStore
-from resources.label_store import LabelStoreRoot
 
 ORACLE_NOTE = "ORACLE: boxes are projected ground truth (ablation / synthetic demo), not detector output"
 

@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import dagster as dg
 
-from assets.partitions import FRAME_KEYS, SCENES, AssetJob, missing_frame_keys
+from assets.partitions import FRAME_KEYS, SCENES, AssetJob, frame_partition_key, missing_frame_keys
 from assets.run_order import FRAMES_JOB, INGEST_JOB, ROLLUP_JOB, step_request
 from assets.scenes import LOG_VERSIONS
 from cm3d_pipeline.errors import Cm3dError, IncompleteLogError
@@ -153,7 +153,8 @@ def _ingested(instance: dg.DagsterInstance, scene: str, version: str) -> bool:
 def _labeled_since(instance: dg.DagsterInstance, scene: str, storage_id: int, last_frame_asset: dg.AssetKey) -> bool:
     """Whether the scene's first keyframe got `last_frame_asset` after the manifest materialization `storage_id`."""
     return bool(instance.fetch_materializations(
-        dg.AssetRecordsFilter(asset_key=last_frame_asset, asset_partitions=[f"{frame_key(0)}|{scene}"], after_storage_id=storage_id),
+        dg.AssetRecordsFilter(asset_key=last_frame_asset, asset_partitions=[str(frame_partition_key(scene, 0))],
+                              after_storage_id=storage_id),
         limit=1).records)
 
 

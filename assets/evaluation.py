@@ -10,9 +10,9 @@ import pyarrow.compute as pc
 from assets._frames import scene_boxes, scene_failures
 from assets.partitions import SCENE_OF_FRAME, SCENES
 from cm3d_pipeline import paths
-from cm3d_pipeline.evaluation.ablation_table import collect_table, markdown_table
 from cm3d_pipeline.boxes import classified
 from cm3d_pipeline.errors import Cm3dError
+from cm3d_pipeline.evaluation.ablation_table import collect_table, markdown_table
 from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, pr_curve_png, samples_from_manifest
 from cm3d_pipeline.evaluation.runner import EvaluationReport
 from cm3d_pipeline.labeling.config import ablation_configs

@@ -28,10 +28,10 @@ from cm3d_pipeline.labeling.nms3d import nms_3d
 from cm3d_pipeline.labeling.priors import load_shape_priors
 from cm3d_pipeline.labeling.records import MASK_SCHEMA
 from cm3d_pipeline.labeling.tracks import refine_log_scene
+from resources.label_store import LabelStoreRoot
 from resources.labeling import LabelingSettings
 from resources.models import Segmenter
 from resources.sensor_logs import SensorLogStore
-from resources.label_store import LabelStoreRoot
 
 GROUP = "labeling_3d"
 

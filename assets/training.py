@@ -26,8 +26,8 @@ from cm3d_pipeline.training.split import DEFAULT_BUDGETS_PCT, SplitConfig, Train
 from cm3d_pipeline.training.stages import (
     GROUND_TRUTH, PSEUDO_LABELS, evaluation_rows, self_training_frame, split_scenes, teacher_predictions, train_stage,
 )
-from resources.sensor_logs import SensorLogStore
 from resources.label_store import LabelStoreRoot
+from resources.sensor_logs import SensorLogStore
 from resources.training import DetectorTraining
 
 GROUP = "training"

@@ -103,6 +103,17 @@ class Entry:
     version: str  # size plus mtime (local) or ETag (object stores): changes when the content does
 
 
+def _local_version(stat: os.stat_result) -> str:
+    return f"{stat.st_size}-{stat.st_mtime_ns}"
+
+
+def _remote_size_and_version(info: dict) -> tuple[int, str]:
+    """An object's size and version (size plus ETag, else another change marker the backend lists)."""
+    size = int(info.get("size") or 0)
+    tag = info.get("ETag") or info.get("etag") or info.get("md5") or info.get("LastModified") or info.get("mtime") or ""
+    return size, f"{size}-{str(tag).strip(chr(34))}"
+
+
 def list_dir(directory: StoragePath) -> list[Entry]:
     """The children of a directory, sorted by name, in one listing call (empty when it does not exist)."""
     if not is_remote(directory):
@@ -113,8 +124,7 @@ def list_dir(directory: StoragePath) -> list[Entry]:
             for e in it:
                 is_dir = e.is_dir()
                 stat = e.stat()
-                entries.append(Entry(directory / e.name, is_dir, 0 if is_dir else stat.st_size,
-                                     f"{stat.st_size}-{stat.st_mtime_ns}"))
+                entries.append(Entry(directory / e.name, is_dir, 0 if is_dir else stat.st_size, _local_version(stat)))
         return sorted(entries, key=lambda e: e.path.name)
     fs = directory.fs
     try:
@@ -127,21 +137,16 @@ def list_dir(directory: StoragePath) -> list[Entry]:
         if info["name"].rstrip("/") == directory.path.rstrip("/"):
             continue  # some backends list the directory itself
         is_dir = info.get("type") == "directory"
-        size = int(info.get("size") or 0)
-        tag = info.get("ETag") or info.get("etag") or info.get("md5") or info.get("LastModified") or info.get("mtime") or ""
-        entries.append(Entry(directory / name, is_dir, size, f"{size}-{str(tag).strip(chr(34))}"))
+        size, version = _remote_size_and_version(info)
+        entries.append(Entry(directory / name, is_dir, size, version))
     return sorted(entries, key=lambda e: e.path.name)
 
 
 def file_version(path: StoragePath) -> str:
     """What identifies one version of a file, as `list_dir` gives it (size plus mtime or ETag)."""
     if not is_remote(path):
-        stat = os.stat(path)
-        return f"{stat.st_size}-{stat.st_mtime_ns}"
-    info = path.fs.info(path.path)
-    size = int(info.get("size") or 0)
-    tag = info.get("ETag") or info.get("etag") or info.get("md5") or info.get("LastModified") or info.get("mtime") or ""
-    return f"{size}-{str(tag).strip(chr(34))}"
+        return _local_version(os.stat(path))
+    return _remote_size_and_version(path.fs.info(path.path))[1]
 
 
 def exists_dir(directory: StoragePath) -> bool:

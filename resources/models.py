@@ -10,6 +10,7 @@ explicit dict per resource (DETECTOR_BUILDERS, SEGMENTER_BUILDERS).
 
 import logging
 from collections.abc import Callable
+
 import dagster as dg
 from pydantic import PrivateAttr
 
@@ -19,8 +20,6 @@ from cm3d_pipeline.labeling.detectors.prompts import PromptTable, class_name_pro
 from cm3d_pipeline.labeling.segmenters.base import SegmenterBackend
 
 logger = logging.getLogger(__name__)
-
-
 
 # The oracle's error model wherever cm3d itself runs the oracle (cm3d demo, cm3d study, cm3d
 # ablation): ground truth projected with 5 % box noise, 10 % misses, 0.2 false positives per
@@ -106,7 +105,6 @@ class Detector2D(dg.ConfigurableResource):
         if self._model is None or (self.uses_prompts and self._model_synonyms != synonym_prompts):
             self._model, self._model_synonyms = self.build(synonym_prompts), synonym_prompts
         return self._model
-
 
 
 def _coco_ssd(r: Detector2D, prompts: PromptTable) -> DetectorBackend:

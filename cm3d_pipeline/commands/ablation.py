@@ -80,9 +80,9 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for the rows' label stores, the Dagster instance and the table")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every log)")
     parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR,
-                        help="2D detector backend (default coco-ssd+yolov4-tiny; oracle = projected ground truth, for synthetic data)")
+                        help=f"2D detector backend (default {DEFAULT_DETECTOR}; oracle = projected ground truth, for synthetic data)")
     parser.add_argument("--weights", default="", help="model directory of grounding-dino / owlv2 / sam")
-    parser.add_argument("--segmenter", choices=SEGMENTERS, default=DEFAULT_SEGMENTER, help="segmenter backend (default grabcut)")
+    parser.add_argument("--segmenter", choices=SEGMENTERS, default=DEFAULT_SEGMENTER, help=f"segmenter backend (default {DEFAULT_SEGMENTER})")
     parser.add_argument("--grabcut-crop-px", type=int, default=None,
                         help="GrabCut crop size (default: the segmenter resource's, 80 px; 256 is ~15x slower)")
 

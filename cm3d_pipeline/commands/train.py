@@ -2,8 +2,9 @@
 
 `cm3d train` learns a per-frame box asset of the label store (pseudo-labels or ground truth) on
 the logs' LiDAR and writes RUN_DIR/checkpoint.pt and RUN_DIR/train.json; `--nproc N` runs it
-under torchrun with N processes (training.distributed.train_under_torchrun). `cm3d predict` runs a checkpoint over every keyframe of the
-chosen scenes and writes nuScenes results JSON with the sample tokens `cm3d export` uses.
+under torchrun with N processes (training.distributed.train_under_torchrun). `cm3d predict`
+runs a checkpoint over every keyframe of the chosen scenes and writes nuScenes results JSON
+with the sample tokens `cm3d export` uses.
 """
 
 from __future__ import annotations

@@ -1,11 +1,12 @@
 """The Dagster code location of cm3d: every asset, job, sensor and resource meets here.
 
-`dagster dev -w workspace.yaml` loads `defs`. Paths come from the resources' fields, which
+`code_location()` builds the Definitions that `cm3d_pipeline.definitions` exposes as `defs`
+(what `dagster dev -w workspace.yaml` loads). Paths come from the resources' fields, which
 default to $CM3D_LOGS / $CM3D_LABELS (folders or URLs such as s3://bucket/logs), else
 $CM3D_HOME/logs and $CM3D_HOME/labels (CM3D_HOME defaults to ~/.cm3d), resolved when a run or
 tick uses them. Models default to the offline backends (coco-ssd, grabcut).
 A data root may hold `resources.json` (resources/settings_file.py: detector, segmenter, labeling
-settings); `cm3d demo` writes one so the code location over a demo uses the demo's models.
+settings, and the roots `cm3d label` recorded); `cm3d demo` writes one so the code location over a demo uses the demo's models.
 Schedules: `relabel_schedule` (on; cron $CM3D_RELABEL_CRON, default nightly 02:00, at most
 $CM3D_RELABEL_MAX_SCENES scenes per tick, default 20) and `training_schedule` (off until turned
 on; cron $CM3D_TRAINING_CRON, default Sundays 04:00).
@@ -25,8 +26,8 @@ import dagster as dg  # noqa: E402
 
 from assets import calibration, detection, evaluation, exports, ground_truth, lifting, scenes  # noqa: E402
 from assets.checks import ASSET_CHECKS  # noqa: E402
-from assets.run_order import FRAMES_JOB, INGEST_JOB, ROLLUP_JOB, SUMMARY_JOB  # noqa: E402
 from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, build_scene_rollup_sensor, incomplete_timeout_s  # noqa: E402
+from assets.run_order import FRAMES_JOB, INGEST_JOB, ROLLUP_JOB, SUMMARY_JOB  # noqa: E402
 from assets.schedules import build_relabel_schedule, build_training_schedule  # noqa: E402
 from assets.training import TrainingGraph, build_training_graph, training_chain_sensor  # noqa: E402
 from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore  # noqa: E402

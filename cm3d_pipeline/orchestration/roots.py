@@ -20,10 +20,13 @@ from resources.settings_file import record_paths, recorded_paths
 FIRST_ASSET = dg.AssetKey("scene_manifest")  # every labeled scene has one
 
 
+def _labels_env() -> str:
+    return os.environ.get(paths.LABELS_ENV, "").strip()
+
+
 def location_label_root() -> StoragePath:
     """The label root the code location of this data root reads."""
-    env = os.environ.get(paths.LABELS_ENV, "").strip()
-    return as_path(env or recorded_paths().get("labels") or paths.label_dir())
+    return as_path(_labels_env() or recorded_paths().get("labels") or paths.label_dir())
 
 
 def choose_roots(instance: dg.DagsterInstance, logs: StoragePath, labels: str | None) -> StoragePath:
@@ -33,10 +36,9 @@ def choose_roots(instance: dg.DagsterInstance, logs: StoragePath, labels: str | 
         Cm3dError: LABELS differs from the root the code location reads, and $CM3D_LABELS fixes
             that root or the instance already holds labels made in it.
     """
-    current = location_label_root()
+    env, current = _labels_env(), location_label_root()
     chosen = as_path(labels) if labels else current
     if str(chosen) != str(current):
-        env = os.environ.get(paths.LABELS_ENV, "").strip()
         if env:
             raise Cm3dError(f"--labels {chosen}: ${paths.LABELS_ENV}={env} is the label root of this instance's code location; "
                             f"unset it or label into {env}")
@@ -44,7 +46,7 @@ def choose_roots(instance: dg.DagsterInstance, logs: StoragePath, labels: str | 
             raise Cm3dError(f"--labels {chosen}: the Dagster instance at {instance.root_directory} holds labels made in {current}, "
                             f"which its code location reads; label into {current}, or give {chosen} its own instance "
                             f"(set DAGSTER_HOME and {paths.HOME_ENV} to another folder)")
-    if not os.environ.get(paths.LABELS_ENV, "").strip():
+    if not env:
         recorded = recorded_paths()
         if recorded.get("labels") != str(chosen) or recorded.get("logs") != str(logs):
             written = record_paths(logs=str(logs), labels=str(chosen))

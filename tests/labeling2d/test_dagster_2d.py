@@ -130,12 +130,14 @@ def test_the_labeling_setting_synonym_prompts_decides_the_prompts_a_prompted_det
         labels = tmp_path / f"labels-{synonyms}"
         with dg.instance_for_test() as instance:
             register_scene_partitions(instance, {"synth-0001": 1})
-            resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=LabelStoreRoot(root=str(labels))),
-                         "label_store": LabelStoreRoot(root=str(labels)), "detector": Detector2D(backend="owlv2", weights="unused"),
+            root = LabelStoreRoot(root=str(labels))
+            resources = {"sensor_logs": SensorLogStore(log_dir=str(logs)), "io_manager": LabelStoreIOManager(label_store=root),
+                         "label_store": root, "detector": Detector2D(backend="owlv2", weights="unused"),
                          "labeling": LabelingSettings.from_overrides({"synonym_prompts": synonyms})}
             dg.materialize([scene_manifest], instance=instance, resources=resources, partition_key="synth-0001")
-            result = dg.materialize([scene_manifest, camera_detections], selection=[camera_detections], instance=instance,
-                                    resources=resources, tags=scene_frame_range_tags("synth-0001", 1))
-            assert result.success
+            dg.materialize([scene_manifest, camera_detections], selection=[camera_detections], instance=instance,
+                           resources=resources, tags=scene_frame_range_tags("synth-0001", 1))
+        stored = LabelStore(labels).read("camera_detections", "synth-0001", "000")
+        assert stored.num_rows == 0 and "score" in stored.column_names  # the recorder finds nothing; its table is stored
     assert [len(p.phrases) for p in built] == [len(load_prompt_table().phrases), len(class_name_prompts().phrases)]
     assert built[0].phrases != built[1].phrases
