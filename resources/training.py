@@ -6,12 +6,15 @@ share an architecture, so they read it here, not from per-stage run config. It b
 checks its config when a run starts, so a bad preset or field fails before any training.
 """
 
-import json
+from typing import Any
 
 import dagster as dg
 from pydantic import PrivateAttr
 
 from cm3d_pipeline.training.config import TrainingConfig
+from resources.config_schema import dotted, from_dotted, overrides_class
+
+TrainingOverrides = overrides_class(TrainingConfig)
 
 
 class DetectorTraining(dg.ConfigurableResource):
@@ -19,14 +22,14 @@ class DetectorTraining(dg.ConfigurableResource):
 
     Attributes:
         preset: training preset ("nuscenes" for real drives on a GPU, "tiny" for CPU and tests).
-        overrides_json: dotted TrainingConfig overrides as a JSON object, e.g.
-            '{"optim.batch_size": 8, "data.num_sweeps": 5}'.
+        overrides: TrainingConfig fields to change on top of the preset, nested as the config is
+            (e.g. optim.batch_size, data.num_sweeps); empty fields keep the preset's values.
         device: "cpu" or "cuda".
         nproc: processes per model run; > 1 trains under torchrun (one per GPU).
     """
 
     preset: str = "nuscenes"
-    overrides_json: str = "{}"
+    overrides: TrainingOverrides = TrainingOverrides()  # type: ignore[valid-type]
     device: str = "cpu"
     nproc: int = 1
     _config: TrainingConfig | None = PrivateAttr(default=None)
@@ -36,9 +39,15 @@ class DetectorTraining(dg.ConfigurableResource):
 
     def base_config(self) -> TrainingConfig:
         """The preset with the overrides (raises TrainingConfigError naming a bad field)."""
-        return TrainingConfig.preset_config(self.preset).with_overrides(**json.loads(self.overrides_json or "{}"))
+        return TrainingConfig.preset_config(self.preset).with_overrides(**dotted(self.overrides))
 
     def config(self, **stage: object) -> TrainingConfig:
         """The shared config with one stage's dotted overrides (None values keep the shared ones)."""
         base = self._config if self._config is not None else self.base_config()
         return base.with_overrides(**{k: v for k, v in stage.items() if v is not None})
+
+    @classmethod
+    def from_overrides(cls, preset: str = "nuscenes", overrides: dict[str, Any] | None = None, **fields: Any) -> "DetectorTraining":
+        """The settings of a preset and dotted overrides (raises TrainingConfigError naming a bad preset or field)."""
+        typed = from_dotted(TrainingOverrides, TrainingConfig.preset_config(preset), overrides or {})
+        return cls(preset=preset, overrides=typed, **fields)

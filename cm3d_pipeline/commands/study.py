@@ -149,7 +149,7 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
     logger.info("labeled in %.0f s: pseudo-labels mAP %.3f", timings["labeling"], pseudo["mAP"])
 
     graph = build_training_graph(tuple(budget_name(b) for b in budgets), rounds=rounds)
-    training = DetectorTraining(preset=p["training_preset"], overrides_json=json.dumps({**p["training_overrides"], "optim.seed": seed}))
+    training = DetectorTraining.from_overrides(p["training_preset"], {**p["training_overrides"], "optim.seed": seed})
     stage = p["stages"]
     op_config: dict[str, dict[str, Any]] = {
         "training_split": {"seed": seed, "val_fraction": p["val_fraction"]},

@@ -6,7 +6,6 @@ boxes, box masks), then the training chain with one-epoch schedules on a 25 m gr
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -26,14 +25,14 @@ from resources.training import DetectorTraining
 pytestmark = pytest.mark.slow  # whole DAG runs or subprocesses (pyproject: markers)
 
 BUDGETS = ("20pct", "100pct")
-SMALL = json.dumps({"grid.point_range_m": [-25.6, -25.6, -5, 25.6, 25.6, 3], "optim.batch_size": 1})
+SMALL = {"grid.point_range_m": [-25.6, -25.6, -5, 25.6, 25.6, 3], "optim.batch_size": 1}
 OPS = {"training_split": {"seed": 1, "val_scenes": ["synth-0002"]}, "pretrained_detector": {"epochs": 1},
        "finetuned_detector": {"epochs": 1}, "scratch_detector": {"epochs": 1}, "self_trained_detector": {"epochs": 1},
        "detector_eval": {"max_range": 25.0}}
 
 
 def _training() -> DetectorTraining:
-    return DetectorTraining(preset="tiny", overrides_json=SMALL)
+    return DetectorTraining.from_overrides("tiny", SMALL)
 
 
 @pytest.fixture(scope="module")
