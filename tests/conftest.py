@@ -16,13 +16,37 @@ AV2_LOG = SHARED_DATA / "av2-7fab2350"
 NUSC_SCENE = SHARED_DATA / "nuscenes-scene0523"
 
 
+TMPFS = Path("/dev/shm")
+TMPFS_MIN_FREE = 8 << 30  # a whole run writes ~1.5 GB of temporary files; leave the rest of memory alone
+
+
+def _temporary_files_in_memory() -> None:
+    """Temporary files (pytest's tmp_path, the Dagster instances and label stores the tests write,
+    and those of the processes they start) on tmpfs when there is room and $TMPDIR is not set.
+
+    Dagster's SQLite storage commits (and fsyncs) once per event; on this machine's disk a
+    2-scene demo took 23 s with its files on disk and 21 s in memory.
+    """
+    if os.environ.get("TMPDIR") or not TMPFS.is_dir() or not os.access(TMPFS, os.W_OK):
+        return
+    stats = os.statvfs(TMPFS)
+    if stats.f_bavail * stats.f_frsize < TMPFS_MIN_FREE:
+        return
+    folder = TMPFS / f"cm3d-tests-{os.getuid()}"
+    folder.mkdir(mode=0o700, exist_ok=True)
+    os.environ["TMPDIR"] = str(folder)
+    tempfile.tempdir = None  # recomputed from $TMPDIR on next use
+
+
 def pytest_configure(config: pytest.Config) -> None:
-    """Tests never write into the user's data root; under xdist, each worker (and the processes it
-    starts) computes on one thread.
+    """Tests never write into the user's data root and keep temporary files in memory when there is
+    room; under xdist, each worker (and the processes it starts) computes on one thread.
 
     Two workers with torch's and OpenCV's default pools (one thread per core each) oversubscribe
     the cores: the training fixtures ran 3x slower beside another worker than alone.
     """
+    if not os.environ.get("PYTEST_XDIST_WORKER"):  # the workers inherit the controller's $TMPDIR
+        _temporary_files_in_memory()
     if not os.environ.get("CM3D_HOME"):  # `cm3d label` records its roots in $CM3D_HOME/resources.json
         os.environ["CM3D_HOME"] = tempfile.mkdtemp(prefix="cm3d-test-home-")
     if not os.environ.get("PYTEST_XDIST_WORKER"):

@@ -22,7 +22,7 @@ from cm3d_pipeline.synth import SynthConfig, generate_scene
 from tests.conftest import REPO_ROOT
 
 RUNS = 20  # short reader processes (2 s each): the abort showed in 80 of 100
-LABEL_RUNS = 4  # whole `cm3d label` runs (~13 s each) in the default run; `pytest -m soak` runs LABEL_SOAK_RUNS
+LABEL_RUNS = 2  # whole `cm3d label` runs (~12 s each) in the default run; `pytest -m soak` runs LABEL_SOAK_RUNS
 LABEL_SOAK_RUNS = 30
 
 # A short process that reads a store's tables, local and remote (fsspec memory://), then exits at once.

@@ -1,4 +1,5 @@
-"""The documented command lines: `cm3d label` (quiet, with metrics) and `dagster asset materialize`."""
+"""The documented command lines: `cm3d label` (quiet, with metrics, one label root per instance) and
+`dagster asset materialize`."""
 
 from __future__ import annotations
 
@@ -33,20 +34,6 @@ def _env(tmp_path: Path) -> dict[str, str]:
 
 def _run(cmd: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, cwd=REPO, env=_env(tmp_path), capture_output=True, text=True, timeout=600)
-
-
-def test_cm3d_label_prints_metrics_and_no_warnings(logs: Path, tmp_path: Path) -> None:
-    done = _run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "labels"),
-                 "--detector", "oracle", "--segmenter", "box"], tmp_path)
-    assert done.returncode == 0, done.stderr[-2000:]
-    text = done.stdout + done.stderr
-    assert "scene synth-0000: 2 keyframes," in done.stdout and "mAP " in done.stdout and "NDS " in done.stdout
-    noise = [line for line in text.splitlines() if "Warning" in line or "Context impl" in line or "stamp_revision" in line]
-    assert noise == [], noise
-    assert len(text.splitlines()) < 15
-    assert "enabled: false" in (tmp_path / "dagster" / "dagster.yaml").read_text()  # telemetry off in a new home
-    bad = _run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--scenes", "nope"], tmp_path)
-    assert bad.returncode == 2 and "scenes ['nope'] have no log" in bad.stderr and len(bad.stderr.splitlines()) == 1
 
 
 def test_dagster_asset_materialize_runs_the_manifest_and_every_per_frame_stage_of_a_scene(logs: Path, tmp_path: Path) -> None:
@@ -97,6 +84,15 @@ def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp
                "--segmenter", "box", "--scenes", "synth-0000")
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"now reads labels from {labels}" in done.stdout
+    # quiet, with metrics: no library warnings or migration chatter, a few lines in all
+    text = done.stdout + done.stderr
+    assert "scene synth-0000: 2 keyframes," in done.stdout and "mAP " in done.stdout and "NDS " in done.stdout
+    noise = [line for line in text.splitlines() if "Warning" in line or "Context impl" in line or "stamp_revision" in line]
+    assert noise == [], noise
+    assert len(text.splitlines()) < 15
+    assert "enabled: false" in (tmp_path / "dagster" / "dagster.yaml").read_text()  # telemetry off in a new home
+    bad = run("cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--scenes", "nope")
+    assert bad.returncode == 2 and "scenes ['nope'] have no log" in bad.stderr and len(bad.stderr.splitlines()) == 1
     in_process = tmp_path / "in_process.yaml"
     in_process.write_text("execution:\n  config:\n    in_process: {}\n")
     again = run("dagster", "asset", "materialize", "-m", "cm3d_pipeline.definitions", "-c", str(in_process),

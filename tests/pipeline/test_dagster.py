@@ -30,6 +30,17 @@ def instance():
         yield inst
 
 
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Both tiny scenes labelled by run_scenes on one instance (kept for the module; tests write no labels)."""
+    root = tmp_path_factory.mktemp("labelled")
+    write_tiny_log(root / "logs" / "tiny-a.mcap", scene="tiny-a", num_keyframes=3)
+    write_tiny_log(root / "logs" / "tiny-b.mcap", scene="tiny-b", num_keyframes=2, seed=1)
+    with dg.instance_for_test() as inst:
+        results = run_scenes(inst, root / "logs", root / "labels")
+        yield {"instance": inst, "logs": root / "logs", "labels": root / "labels", "results": results}
+
+
 def test_definitions_load() -> None:
     repo = d.code_location().get_repository_def()
     keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
@@ -43,9 +54,8 @@ def test_definitions_load() -> None:
 
 
 @pytest.mark.slow
-def test_run_scenes_stores_one_file_per_frame(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
-    labels = tmp_path / "labels"
-    results = run_scenes(instance, logs, labels)
+def test_run_scenes_stores_one_file_per_frame(labelled: dict) -> None:
+    instance, labels, results = labelled["instance"], labelled["labels"], labelled["results"]
     assert [(r.scene, r.num_frames) for r in results] == [("tiny-a", 3), ("tiny-b", 2)]
     store = LabelStore(labels)
     assert store.frames("ground_truth_boxes", "tiny-a") == ["000", "001", "002"]
@@ -59,9 +69,8 @@ def test_run_scenes_stores_one_file_per_frame(logs: Path, tmp_path: Path, instan
 
 
 @pytest.mark.slow
-def test_frame_a_scene_does_not_have_fails_clearly(logs: Path, tmp_path: Path, instance: dg.DagsterInstance) -> None:
-    labels = tmp_path / "labels"
-    run_scenes(instance, logs, labels, scenes=["tiny-a", "tiny-b"])
+def test_frame_a_scene_does_not_have_fails_clearly(labelled: dict) -> None:
+    instance, logs, labels = labelled["instance"], labelled["logs"], labelled["labels"]
     resources = d.build_resources(log_dir=str(logs), label_root=str(labels))
     with pytest.raises(Exception, match="scene tiny-b has only 2 keyframes"):
         dg.materialize(d.FRAME_ASSETS + d.SCENE_ASSETS, selection=d.FRAME_ASSETS, instance=instance, resources=resources,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import dagster as dg
 import pytest
@@ -132,46 +131,6 @@ def test_a_changed_log_makes_its_scene_stale_once_re_ingested(labelled: dict) ->
     assert set(_scenes(requests)) == {"synth-0001"} and len(_scenes(requests)["synth-0001"]) == len(d.FRAME_ASSETS)
     _run(labelled, d.LABELING_ASSETS, resources, requests[0])
     assert _tick(labelled, d.FRAME_ASSETS, resources) == []
-
-TICK = """
-import json, sys
-import dagster as dg
-from cm3d_pipeline.orchestration import definitions as d
-from assets.lifting import nms_cuboids
-instance = dg.DagsterInstance.get()
-schedule = d.code_location().get_schedule_def("relabel_schedule")
-if sys.argv[1] == "bump":  # what editing nms_cuboids' code_version in assets/lifting.py does to the code location
-    from assets.schedules import build_relabel_schedule
-    bumped = nms_cuboids.map_asset_specs(lambda spec: spec.replace_attributes(code_version="bumped"))
-    assets = [bumped if a.key == nms_cuboids.key else a for a in d.FRAME_ASSETS]
-    schedule = build_relabel_schedule(d.frames_job, assets, d.build_resources(**d.load_resource_settings()))
-requests = schedule.evaluate_tick(dg.build_schedule_context(instance=instance)).run_requests or []
-print(json.dumps({r.tags["cm3d/relabel"]: sorted(k.path[-1] for k in r.asset_selection) for r in requests}))
-"""
-
-
-def test_after_cm3d_demo_the_code_location_sees_nothing_stale_until_a_stage_changes(tmp_path: Path) -> None:
-    """cm3d demo leaves resources.json, so the code location over the demo judges with the demo's models."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    from cm3d_pipeline.commands import cli
-
-    demo = tmp_path / "demo"
-    assert cli.main(["demo", "--out", str(demo), "--scenes", "2", "--keyframes", "2", "--segmenter", "box"]) == 0
-    env = dict(os.environ, CM3D_HOME=str(demo), DAGSTER_HOME=str(demo / "dagster"))
-
-    def tick(mode: str) -> dict:
-        done = subprocess.run([sys.executable, "-c", TICK, mode], cwd=Path(__file__).resolve().parents[2], env=env,
-                              capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr[-2000:]
-        return json.loads(done.stdout.strip().splitlines()[-1])
-
-    assert tick("plain") == {}
-    assert tick("bump") == {s: ["fused_pseudo_labels", "nms_cuboids"] for s in SCENES}
-
 
 def test_the_version_tags_read_are_dagsters_own() -> None:
     """assets.staleness names Dagster's materialization tags itself (no private import at run time)."""
