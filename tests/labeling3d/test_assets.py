@@ -78,7 +78,8 @@ def test_fusion_calibration_is_fitted_on_held_out_scenes_and_used_by_fusion(tmp_
 
     logs, labels = tmp_path / "logs", tmp_path / "labels"
     for i in range(2):
-        generate_scene(logs / f"synth-000{i}.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=i, name=f"synth-000{i}")
+        generate_scene(logs / f"synth-000{i}.mcap", SynthConfig().with_overrides(num_keyframes=2, image_width=480, image_height=270),
+                       seed=i, name=f"synth-000{i}")
     models = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backend="box")}
     with dg.instance_for_test() as instance:
         run_scenes(instance, logs, labels, resources=models, log_level="WARNING")

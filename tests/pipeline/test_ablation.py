@@ -25,9 +25,16 @@ def test_rows_are_cumulative_and_round_trip_as_overrides() -> None:
         assert LabelingConfig().with_overrides(**json.loads(json.dumps(flat_overrides(config)))) == config
 
 
-def test_ablation_writes_a_table_with_one_row_per_configuration(tmp_path: Path) -> None:
-    logs = tmp_path / "logs"
-    generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=0, name="synth-0000")
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One synthetic scene (2 keyframes, 640x360 cameras), shared read-only by the module's tests."""
+    logs = tmp_path_factory.mktemp("ablation") / "logs"
+    generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2, image_width=640, image_height=360),
+                   seed=0, name="synth-0000")
+    return logs
+
+
+def test_ablation_writes_a_table_with_one_row_per_configuration(logs: Path, tmp_path: Path) -> None:
     all_rows = ablation_configs()
     rows = {name: all_rows[name] for name in ("+erosion", "+compensation")}
     table = run_ablation(tmp_path / "ablation", logs, detector=Detector2D(backend="oracle"), segmenter=Segmenter(backend="box"), rows=rows)
@@ -43,14 +50,12 @@ def test_ablation_writes_a_table_with_one_row_per_configuration(tmp_path: Path) 
     assert LabelStore(tmp_path / "ablation" / "labels" / "erosion").frames("fused_pseudo_labels", "synth-0000") == ["000", "001"]
 
 
-def test_ablation_asset_reads_the_rows_cm3d_ablation_ran(tmp_path: Path) -> None:
+def test_ablation_asset_reads_the_rows_cm3d_ablation_ran(logs: Path, tmp_path: Path) -> None:
     import dagster as dg
 
     from assets.evaluation import ablation_table
     from cm3d_pipeline.orchestration import definitions as d
 
-    logs = tmp_path / "logs"
-    generate_scene(logs / "synth-0000.mcap", SynthConfig().with_overrides(num_keyframes=2), seed=1, name="synth-0000")
     resources = d.build_resources(log_dir=str(logs), label_root=str(tmp_path / "labels"))
     config = {"ops": {"ablation_table": {"config": {"out_dir": str(tmp_path / "ablation"), "rows": ["+nms"]}}}}
     with dg.instance_for_test() as instance:

@@ -37,51 +37,55 @@ def _label(tmp_path: Path, logs: Path) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=600)
 
 
-def _damaged_log(tmp_path: Path, damage: str) -> tuple[Path, str]:
-    """A 3-keyframe tiny log whose keyframe 1 has a NaN sweep or an undecodable image; (logs dir, topic at fault)."""
-    logs = tmp_path / "logs"
+DAMAGED_SCENES = {"nan_sweep": "tiny-nan", "corrupt_jpeg": "tiny-jpeg"}
+
+
+@pytest.fixture(scope="module")
+def damaged(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Two 3-keyframe tiny logs whose keyframe 1 has a NaN sweep or an undecodable image, labelled by one `cm3d label`."""
+    root = tmp_path_factory.mktemp("damaged")
+    logs = root / "logs"
     logs.mkdir()
-    if damage == "nan_sweep":  # 2 sweeps per keyframe: sweep 2 is keyframe 1's, and keyframe 2's past sweep
-        write_tiny_log(logs / "tiny-0000.mcap", num_keyframes=3, nan_at_sweep=2)
-        return logs, topics.LIDAR
-    good = write_tiny_log(tmp_path / "tiny-0000.mcap", num_keyframes=3)
-    corrupt_jpeg(good, logs / "tiny-0000.mcap", image=1)
-    return logs, topics.image_topic("CAM_FRONT")
+    # 2 sweeps per keyframe: sweep 2 is keyframe 1's, and keyframe 2's past sweep
+    write_tiny_log(logs / "tiny-nan.mcap", scene="tiny-nan", num_keyframes=3, nan_at_sweep=2)
+    good = write_tiny_log(root / "tiny-jpeg.mcap", scene="tiny-jpeg", num_keyframes=3)
+    corrupt_jpeg(good, logs / "tiny-jpeg.mcap", image=1)
+    return {"root": root, "logs": logs, "done": _label(root, logs)}
 
 
 @pytest.mark.parametrize("damage", ["nan_sweep", "corrupt_jpeg"])
-def test_a_damaged_keyframe_fails_alone_and_its_neighbours_land(tmp_path: Path, damage: str) -> None:
-    logs, topic = _damaged_log(tmp_path, damage)
-    with SceneLog(logs / "tiny-0000.mcap") as log:
+def test_a_damaged_keyframe_fails_alone_and_its_neighbours_land(damaged: dict, damage: str) -> None:
+    scene, done = DAMAGED_SCENES[damage], damaged["done"]
+    topic = topics.LIDAR if damage == "nan_sweep" else topics.image_topic("CAM_FRONT")
+    with SceneLog(damaged["logs"] / f"{scene}.mcap") as log:
         t = log.info.keyframes[1].lidar_timestamp_ns if damage == "nan_sweep" else log.info.keyframes[1].camera_timestamps_ns["CAM_FRONT"]
-    done = _label(tmp_path, logs)
     assert done.returncode == 1, done.stdout + done.stderr
-    failed_lines = [line for line in done.stdout.splitlines() if "FAILED alone" in line]
+    failed_lines = [line for line in done.stdout.splitlines() if "FAILED alone" in line and f"scene {scene}," in line]
     assert len(failed_lines) == 1 and "keyframe 001" in failed_lines[0], done.stdout
     assert f"topic {topic}" in failed_lines[0] and f"timestamp {t} ns" in failed_lines[0], failed_lines
-    assert "scene tiny-0000: 2 keyframes" in done.stdout, done.stdout
-    assert "1 keyframes failed alone" in done.stderr
+    assert f"scene {scene}: 2 keyframes" in done.stdout, done.stdout
+    assert "2 keyframes failed alone" in done.stderr  # one per log
 
-    store = LabelStore(tmp_path / "labels")
+    store = LabelStore(damaged["root"] / "labels")
     lidar_stages = ("lidar_sweeps", "bev_boxes")  # they never read images: a bad image costs them nothing
     for asset in FRAME_ASSETS:
-        values = dict(store.iter_frames(asset, "tiny-0000"))
+        values = dict(store.iter_frames(asset, scene))
         assert sorted(values) == ["000", "001", "002"], asset
         failure = values["001"]
         if damage == "corrupt_jpeg" and asset in lidar_stages:
             assert not isinstance(failure, FrameFailure), asset
             continue
         assert isinstance(failure, FrameFailure), (asset, failure)
-        assert failure.topic == topic and failure.timestamp_ns == t and failure.file.endswith("tiny-0000.mcap")
+        assert failure.topic == topic and failure.timestamp_ns == t and failure.file.endswith(f"{scene}.mcap")
         assert not any(isinstance(values[k], FrameFailure) for k in ("000", "002")), asset
     # the neighbours have their labels, the sweeps of keyframe 2 leave out the damaged one
-    labels = dict(store.iter_frames("fused_pseudo_labels", "tiny-0000"))
+    labels = dict(store.iter_frames("fused_pseudo_labels", scene))
     assert all(isinstance(labels[k], pa.Table) for k in ("000", "002"))
-    sweeps = dict(store.iter_frames("lidar_sweeps", "tiny-0000"))
+    sweeps = dict(store.iter_frames("lidar_sweeps", scene))
     assert len(sweeps["002"]) > 0
-    evaluation = store.read("pseudo_label_eval", "tiny-0000")
+    evaluation = store.read("pseudo_label_eval", scene)
     assert list(evaluation["frames_failed_alone"]) == ["001"]
-    export = store.read("scene_export", "tiny-0000")
+    export = store.read("scene_export", scene)
     assert list(export["frames_failed_alone"]) == ["001"]
 
 
