@@ -21,7 +21,7 @@ from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from tests.conftest import REPO_ROOT
 
-RUNS = 20  # short reader processes (2 s each): the abort showed in 80 of 100
+RUNS = 10  # short reader processes (~1 s each): the abort showed in 80 of 100, so 10 miss it with p = 1e-7
 LABEL_RUNS = 2  # whole `cm3d label` runs (~12 s each) in the default run; `pytest -m soak` runs LABEL_SOAK_RUNS
 LABEL_SOAK_RUNS = 30
 

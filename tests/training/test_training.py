@@ -36,6 +36,19 @@ def _train_cmd(root: Path, out: Path, *extra: str) -> list[str]:
             *SMALL_ARGS, *extra]
 
 
+def _train_here(root: Path, out: Path, *extra: str) -> None:
+    """The same `cm3d train` command line, in this process (one thread, as the subprocesses): a reference run
+    without another interpreter start."""
+    from cm3d_pipeline.commands import cli
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the subprocesses' OMP_NUM_THREADS=1: the same float sums in the same order
+    try:
+        assert cli.main(_train_cmd(root, out, *extra)[3:]) == 0
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
 
@@ -135,7 +148,7 @@ def test_run_folder_of_another_run_is_refused(train_root: Path, tmp_path: Path) 
 @pytest.mark.slow
 def test_resume_after_a_crash_equals_an_uninterrupted_run(train_root: Path, tmp_path: Path) -> None:
     extra = ["--epochs", "4"]
-    subprocess.run(_train_cmd(train_root, tmp_path / "whole", *extra), check=True, env=_env(), capture_output=True)
+    _train_here(train_root, tmp_path / "whole", *extra)
     crashed = tmp_path / "crashed"
     proc = subprocess.Popen(_train_cmd(train_root, crashed, *extra), env=_env(), preexec_fn=_signals_default,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -161,7 +174,7 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(train_root: Path, tmp_
 @pytest.mark.slow
 def test_two_gloo_processes_follow_the_single_process_loss_curve(train_root: Path, tmp_path: Path) -> None:
     extra = ["--epochs", "2", "--lr", "3e-4", "--copy-paste", "off"]
-    subprocess.run(_train_cmd(train_root, tmp_path / "one", *extra), check=True, env=_env(), capture_output=True)
+    _train_here(train_root, tmp_path / "one", *extra)
     two = subprocess.run(_train_cmd(train_root, tmp_path / "two", *extra, "--nproc", "2"), env=_env(),
                          capture_output=True, text=True)
     assert two.returncode == 0, two.stderr[-2000:]
