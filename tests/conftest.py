@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import tempfile
@@ -57,6 +58,52 @@ def pytest_configure(config: pytest.Config) -> None:
         sys.modules["torch"].set_num_threads(1)
     if "cv2" in sys.modules:
         sys.modules["cv2"].setNumThreads(1)
+
+
+# Seconds each test file took (setup + call + teardown of its tests) in a default run on 2 cores,
+# for ordering only: `python -m pytest --store-file-durations` rewrites it. A file it does not
+# list costs QUICK_TEST_COST_S per test, or SLOW_TEST_COST_S per `slow` test (pyproject.toml).
+FILE_DURATIONS = Path(__file__).with_name("file_durations.json")
+SLOW_TEST_COST_S, QUICK_TEST_COST_S = 15.0, 0.2
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--store-file-durations", action="store_true",
+                     help=f"write each test file's seconds to {FILE_DURATIONS.name} (the order of the next runs)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Costliest test files first, each file's tests in their own order.
+
+    `--dist loadfile` hands each worker the next whole file as it frees up; starting with the long
+    files (longest processing time first) keeps both workers busy to the end instead of leaving one
+    on the last long file while the other idles.
+    """
+    measured = json.loads(FILE_DURATIONS.read_text()) if FILE_DURATIONS.is_file() else {}
+    guessed: dict[str, float] = {}
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        guessed[path] = guessed.get(path, 0.0) + (SLOW_TEST_COST_S if item.get_closest_marker("slow") else QUICK_TEST_COST_S)
+    cost = {path: measured.get(path, guess) for path, guess in guessed.items()}
+    rank = {path: i for i, path in enumerate(sorted(cost, key=lambda p: -cost[p]))}
+    items.sort(key=lambda item: rank[item.nodeid.split("::")[0]])
+
+
+_file_seconds: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Sum each file's phases (under xdist the controller sees every worker's reports)."""
+    path = report.nodeid.split("::")[0]
+    _file_seconds[path] = _file_seconds.get(path, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if session.config.getoption("store_file_durations") and not os.environ.get("PYTEST_XDIST_WORKER") and _file_seconds:
+        ordered = dict(sorted(((p, round(s, 1)) for p, s in _file_seconds.items()), key=lambda kv: -kv[1]))
+        tmp = FILE_DURATIONS.with_suffix(".json.partial")
+        tmp.write_text(json.dumps(ordered, indent=0) + "\n")
+        tmp.replace(FILE_DURATIONS)
 
 
 def _require(path: Path) -> Path:
