@@ -4,12 +4,12 @@ and the project's import graph, function-local imports included, has no circle."
 from __future__ import annotations
 
 import pkgutil
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 import grimp
-import pytest
-from importlinter.cli import lint_imports
 
 import cm3d_pipeline
 
@@ -21,9 +21,14 @@ def _contracts() -> list[dict]:
     return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
 
 
-def test_import_linter_contracts_pass(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.chdir(ROOT)
-    assert lint_imports(config_filename=str(ROOT / "pyproject.toml"), no_cache=True) == 0  # its report says which import broke which contract
+def test_import_linter_contracts_pass() -> None:
+    """`lint-imports` in its own process: in process it reconfigures logging and disables every logger
+    that already exists (its dictConfig keeps the default disable_existing_loggers), which silenced
+    the warnings of later tests in the same worker."""
+    code = ("import sys; from importlinter.cli import lint_imports; "
+            "sys.exit(lint_imports(config_filename='pyproject.toml', no_cache=True))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]  # the report says which import broke which contract
 
 
 def test_the_library_contract_names_every_library_module() -> None:
