@@ -44,6 +44,10 @@ dagster-user-deployments:
           value: s3://drives/exports
         - name: CM3D_RELABEL_MAX_SCENES
           value: "200"
+        - name: DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS   # also set by the code location when it loads
+          value: "1"
+        - name: DAGSTER_EVENT_BATCH_SIZE                          # the run and step pods: one INSERT per step's batch
+          value: "100"
       envSecrets:
         - name: cm3d-object-store                 # AWS_* incl. AWS_ENDPOINT_URL for MinIO/Ceph
       resources:
@@ -71,6 +75,11 @@ runLauncher:
 
 dagsterDaemon:
   enabled: true
+  env:                                          # Dagster's bookkeeping switches where runs are created (cm3d_pipeline/orchestration/bookkeeping.py)
+    - name: DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS
+      value: "1"
+    - name: DAGSTER_EVENT_BATCH_SIZE
+      value: "100"
   runCoordinator:
     enabled: true
     type: QueuedRunCoordinator
@@ -89,3 +98,8 @@ concurrency:
 
 dagsterWebserver:
   replicaCount: 1
+  env:                                          # Dagster's bookkeeping switches where runs are created (cm3d_pipeline/orchestration/bookkeeping.py)
+    - name: DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS
+      value: "1"
+    - name: DAGSTER_EVENT_BATCH_SIZE
+      value: "100"

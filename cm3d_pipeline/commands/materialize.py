@@ -24,10 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import dagster as dg
 
-    from assets.checks import ASSET_CHECKS
     from assets.partitions import FRAMES, SCENES, register_scene_partitions
     from assets.run_order import frames_target, scene_target
     from cm3d_pipeline.orchestration import definitions as d
+    from cm3d_pipeline.orchestration.local_runs import materialize_selection
     from cm3d_pipeline.orchestration.quiet import instance_home
     from cm3d_pipeline.scenes import select_scenes
     from cm3d_pipeline.sensors.reader import SceneLog
@@ -51,18 +51,15 @@ def run(args: argparse.Namespace) -> int:
     for scene in scenes:
         with SceneLog(found[scene].path) as log:
             counts[scene] = log.num_keyframes
-    everything = [*d.ALL_ASSETS, *ASSET_CHECKS]
     resources = d.build_resources()
     quiet = {"loggers": {"console": {"config": {"log_level": "DEBUG" if args.verbose else "WARNING"}}}}
     with dg.DagsterInstance.get() as instance:  # disposed on return: no storage work left at exit
         register_scene_partitions(instance, counts)
         for scene in scenes:
             if scene_level:  # as the ingest and rollup steps address a scene, then as the frames step (assets.run_order)
-                dg.materialize(everything, selection=scene_level, instance=instance, resources=resources, run_config=quiet,
-                               **scene_target(scene))
+                materialize_selection(instance, scene_level, resources, run_config=quiet, **scene_target(scene))
             if per_frame:
-                dg.materialize(everything, selection=per_frame, instance=instance, resources=resources, run_config=quiet,
-                               **frames_target(scene, counts[scene]))
+                materialize_selection(instance, per_frame, resources, run_config=quiet, **frames_target(scene, counts[scene]))
             print(f"{scene}: materialized {', '.join(a.key.path[-1] for a in scene_level + per_frame) or 'nothing'} "
                   f"over {counts[scene]} keyframes")
     if others:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 
+from cm3d_pipeline.orchestration.bookkeeping import cheap_bookkeeping
 from cm3d_pipeline.orchestration.quiet import quiet_dagster
 
 quiet_dagster()  # before the asset modules import: their beta APIs warn at definition time
@@ -154,5 +155,7 @@ def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, o
 
 def code_location() -> dg.Definitions:
     """The code location as Dagster loads it: the models and labeling settings of
-    $CM3D_HOME/resources.json when it exists (cm3d demo writes one), read now, not at import."""
+    $CM3D_HOME/resources.json when it exists (cm3d demo writes one), read now, not at import; and
+    Dagster's bookkeeping switches for the runs its process starts (orchestration.bookkeeping)."""
+    cheap_bookkeeping()
     return build_definitions(resources=build_resources(**load_resource_settings()))

@@ -21,6 +21,7 @@ from assets.run_order import ROLLUP_JOB, SUMMARY_JOB, scene_requests
 from assets.training import stage_run_requests
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.orchestration import definitions as d
+from cm3d_pipeline.orchestration.bookkeeping import cheap_bookkeeping
 from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -56,6 +57,7 @@ def materialize_selection(instance: dg.DagsterInstance, selection: list, resourc
                           **kwargs: Any) -> dg.ExecuteInProcessResult:
     """One in-process run of `selection` among the code location's assets and checks, as the job of
     that selection runs it (kwargs: partition_key, tags, run_config)."""
+    cheap_bookkeeping()
     return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources, **kwargs)
 
 
@@ -185,6 +187,7 @@ def run_training_chain(
                 continue
             start = time.perf_counter()
             logger.info("training chain: %s%s", stage.job_name, f" [{partition}]" if partition else "")
+            cheap_bookkeeping()
             result = dg.materialize(everything, selection=list(stage.assets), instance=instance, resources=res, run_config=config,
                                     partition_key=partition, tags={**request.tags, "cm3d/stage": stage.job_name})
             results.append(StageRunResult(stage.job_name, partition, result.run_id, time.perf_counter() - start))

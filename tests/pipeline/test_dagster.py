@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import dagster as dg
@@ -66,6 +67,28 @@ def test_run_scenes_stores_one_file_per_frame(labelled: dict) -> None:
     # Dagster knows each partition as materialized.
     mats = instance.get_materialized_partitions(dg.AssetKey("ground_truth_boxes"))
     assert str(frame_partition_key("tiny-b", 1)) in mats and "001|tiny-b" in mats
+
+
+@pytest.mark.slow
+def test_a_frames_run_plans_each_asset_once_not_once_per_frame(labelled: dict) -> None:
+    """Dagster's bookkeeping switches (orchestration.bookkeeping) are on in the local runs: a scene's frames
+    run writes one ASSET_MATERIALIZATION_PLANNED per asset, carrying its frames, and one materialization per frame."""
+    instance = labelled["instance"]
+    frames_runs = [r for r in instance.get_runs() if r.tags.get("dagster/asset_partition_range_start") == "000|tiny-a"]
+    assert frames_runs, [dict(r.tags) for r in instance.get_runs()]
+    planned = instance.all_logs(frames_runs[0].run_id, of_type=dg.DagsterEventType.ASSET_MATERIALIZATION_PLANNED)
+    materialized = instance.all_logs(frames_runs[0].run_id, of_type=dg.DagsterEventType.ASSET_MATERIALIZATION)
+    frame_assets = {e.dagster_event.asset_key for e in materialized}
+    assert len(planned) == len(frame_assets) and len(materialized) == 3 * len(frame_assets)  # tiny-a has 3 keyframes
+
+
+def test_the_code_location_and_local_runs_set_the_bookkeeping_switches_unless_set(monkeypatch: pytest.MonkeyPatch) -> None:
+    from cm3d_pipeline.orchestration import bookkeeping
+
+    monkeypatch.delenv(bookkeeping.PLANNED_SUBSET_ENV, raising=False)
+    monkeypatch.setenv(bookkeeping.EVENT_BATCH_ENV, "7")  # a deployment's own choice wins
+    d.code_location()
+    assert os.environ[bookkeeping.PLANNED_SUBSET_ENV] == "1" and os.environ[bookkeeping.EVENT_BATCH_ENV] == "7"
 
 
 @pytest.mark.slow
