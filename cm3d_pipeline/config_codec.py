@@ -43,7 +43,7 @@ def from_plain(cls: type[C], data: Any, error: type[ConfigValueError], where: st
     """
     if not isinstance(data, dict):
         raise error(where.rstrip(".") or cls.__name__, data, "must be an object")
-    hints = _hints(cls)
+    hints = field_hints(cls)
     unknown = sorted(set(data) - set(hints))
     if unknown:
         raise error(f"{where}{unknown[0]}", data[unknown[0]], "unknown field")
@@ -74,7 +74,7 @@ def with_overrides(config: C, error: type[ConfigValueError], **dotted: Any) -> C
 
 
 @cache
-def _hints(cls: type) -> dict[str, Any]:
+def field_hints(cls: type) -> dict[str, Any]:
     """Field name -> resolved type hint, for the init fields of a config dataclass."""
     resolved = typing.get_type_hints(cls)
     return {f.name: resolved[f.name] for f in dataclasses.fields(cls) if f.init}

@@ -22,7 +22,7 @@ from typing import Any, Literal, Optional, Union
 import dagster as dg
 import pydantic
 
-from cm3d_pipeline.config_codec import to_plain
+from cm3d_pipeline.config_codec import field_hints, to_plain
 
 _SCALARS = (bool, int, float, str)
 
@@ -36,7 +36,7 @@ def overrides_class(cls: type) -> type[dg.Config]:
     """
     docs = _attribute_docs(cls)
     fields: dict[str, Any] = {}
-    for name, hint in _hints(cls).items():
+    for name, hint in field_hints(cls).items():
         if dataclasses.is_dataclass(hint):
             nested = overrides_class(hint)
             fields[name] = (nested, pydantic.Field(default_factory=nested, description=docs.get(name)))
@@ -93,11 +93,6 @@ def _field_path(cls: type[dg.Config], parts: list[str]) -> list[str]:
             return path
         cls = field_type
     return path
-
-
-def _hints(cls: type) -> dict[str, Any]:
-    resolved = typing.get_type_hints(cls)
-    return {f.name: resolved[f.name] for f in dataclasses.fields(cls) if f.init}
 
 
 def _annotation(hint: Any, where: str) -> Any:

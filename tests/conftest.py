@@ -101,9 +101,9 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if session.config.getoption("store_file_durations") and not os.environ.get("PYTEST_XDIST_WORKER") and _file_seconds:
         ordered = dict(sorted(((p, round(s, 1)) for p, s in _file_seconds.items()), key=lambda kv: -kv[1]))
-        tmp = FILE_DURATIONS.with_suffix(".json.partial")
-        tmp.write_text(json.dumps(ordered, indent=0) + "\n")
-        tmp.replace(FILE_DURATIONS)
+        from cm3d_pipeline.atomic import atomic_write_text
+
+        atomic_write_text(FILE_DURATIONS, json.dumps(ordered, indent=0) + "\n")
 
 
 def _require(path: Path) -> Path:

@@ -172,6 +172,7 @@ def run_training_chain(
     graph = graph or d.TRAINING
     res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
     everything = d.LABELING_ASSETS + graph.assets
+    cheap_bookkeeping()
     chain = f"local-{int(time.time())}"
     results = []
     for stage in graph.stages:
@@ -187,7 +188,6 @@ def run_training_chain(
                 continue
             start = time.perf_counter()
             logger.info("training chain: %s%s", stage.job_name, f" [{partition}]" if partition else "")
-            cheap_bookkeeping()
             result = dg.materialize(everything, selection=list(stage.assets), instance=instance, resources=res, run_config=config,
                                     partition_key=partition, tags={**request.tags, "cm3d/stage": stage.job_name})
             results.append(StageRunResult(stage.job_name, partition, result.run_id, time.perf_counter() - start))
