@@ -10,6 +10,12 @@ training, ground truth and fused_pseudo_labels, so a failure stops what depends 
 a scene). A failing check's description names the frame and the box. An asset's checks run as
 one step (a multi-asset check, `<asset>_checks`) that reads each partition once: each check
 still has its own name, severity and blocking, and can be selected alone.
+
+The per-frame checks are unpartitioned: one result per run, over every frame the run labelled
+(a scene's frames run), with the failing frames and their boxes in its metadata
+(`failed_frames`). Dagster 1.13 resolves a partitioned check only in a single-partition run (an
+`AssetCheckResult` has no partition), so partitioned specs left one PLANNED execution per frame
+that never resolved; one evaluation per frame would also cost an event per check per frame.
 """
 
 
@@ -21,7 +27,7 @@ from typing import Any
 import dagster as dg
 import numpy as np
 
-from assets.partitions import FRAMES, SCENES
+from assets.partitions import SCENES, frame_partition_key
 from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.failures import FrameFailure
@@ -36,6 +42,7 @@ from resources.sensor_logs import SensorLogStore
 MAX_RANGE_M = 150.0  # every importer's LiDAR range is below this (nuScenes 70-100 m, AV2 ~200 m labelled to 150 m)
 MAX_GRADE = 0.05  # ground height may change by 5 % of the distance from the ego (hills; AV2's city frame)
 SIZE_FACTOR = 3.0
+MAX_LISTED_FRAMES = 200  # failing frames a result's metadata lists by key (a scene has ~40)
 MAP_FLOOR_ENV = "CM3D_SCENE_MAP_FLOOR"
 DEFAULT_MAP_FLOOR = 0.05
 
@@ -76,6 +83,16 @@ class FrameRule:
     severity: dg.AssetCheckSeverity = dg.AssetCheckSeverity.ERROR
 
 
+def _checked_frames(context: dg.AssetCheckExecutionContext, store: LabelStore, asset: str) -> list[str]:
+    """The frames a run's checks cover: the run's partitions, or, for a run of the checks alone
+    (which Dagster runs unpartitioned), every frame of the asset in the label store."""
+    try:
+        return [str(k) for k in context.partition_keys]
+    except dg.DagsterInvariantViolationError:  # "a non-partitioned run"
+        pass
+    return [str(frame_partition_key(scene, frame_index(frame))) for scene in store.scenes(asset) for frame in store.frames(asset, scene)]
+
+
 def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinition:
     """The checks of one per-frame asset as one step: each partition is read once for all its rules.
 
@@ -86,7 +103,7 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
 
     @dg.multi_asset_check(
         name=f"{asset}_checks", can_subset=True,
-        specs=[dg.AssetCheckSpec(name, asset=asset, partitions_def=FRAMES, blocking=r.blocking, description=r.description)
+        specs=[dg.AssetCheckSpec(name, asset=asset, blocking=r.blocking, description=r.description)
                for name, r in specs.items()])
     def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot,
               labeling: LabelingSettings):
@@ -94,10 +111,12 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
         priors = load_shape_priors(labeling.config().lift.shape_priors)  # the table the lifting stage used
         chosen = {k.name: specs[k.name] for k in context.selected_asset_check_keys}
         cache: dict = {}
-        failed: dict[str, list[str]] = {name: [] for name in chosen}
+        failed: dict[str, dict[str, str]] = {name: {} for name in chosen}
         checked = damaged = 0
-        for key in context.partition_keys:
+        scenes: set[str] = set()
+        for key in _checked_frames(context, store, asset):
             scene, frame = split_partition_key(key)
+            scenes.add(scene)
             if store.find(asset, scene, frame) is None:
                 continue  # a frame the scene does not have (ranges skip those)
             extra: dict[str, Any] = {"store": store, "scene": scene, "frame": frame, "priors": priors}
@@ -111,14 +130,16 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
             for name, r in chosen.items():
                 problems = r.rule(value, extra)
                 if problems:
-                    failed[name].append(checks.describe(problems, asset=asset, scene=scene, frame=frame_index(frame or "")))
+                    failed[name][str(key)] = checks.describe(problems, asset=asset, scene=scene, frame=frame_index(frame or ""))
         for name, r in chosen.items():
-            bad = failed[name]
+            bad = list(failed[name].values())
             yield dg.AssetCheckResult(
                 check_name=name, asset_key=asset, passed=not bad, severity=r.severity,
                 description="; ".join(bad[:3]) + (f"; and {len(bad) - 3} more frames" if len(bad) > 3 else "")
                 if bad else f"{checked} frames valid",
-                metadata={"frames_checked": checked, "frames_failed": len(bad), "frames_failed_alone": damaged})
+                metadata={"frames_checked": checked, "frames_failed": len(bad), "frames_failed_alone": damaged,
+                          "scenes": dg.MetadataValue.json(sorted(scenes)),
+                          "failed_frames": dg.MetadataValue.json(dict(list(failed[name].items())[:MAX_LISTED_FRAMES]))})
 
     return check
 

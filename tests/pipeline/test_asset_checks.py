@@ -10,7 +10,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from assets.checks import ASSET_CHECKS, FRAME_CHECKS
-from assets.partitions import scene_frame_range_tags
 from cm3d_pipeline.orchestration import definitions as d
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.orchestration.local_runs import run_scenes
@@ -23,6 +22,12 @@ MODELS = {"detector": Detector2D(backend="oracle"), "segmenter": Segmenter(backe
 
 def _results(result: dg.ExecuteInProcessResult) -> dict[str, dg.AssetCheckEvaluation]:
     return {e.check_name: e for e in result.get_asset_check_evaluations()}
+
+
+def _stored(instance: dg.DagsterInstance) -> dict[str, list]:
+    """Every execution of every asset check the instance recorded, newest first, by check name."""
+    keys = d.code_location().resolve_asset_graph().asset_check_keys
+    return {k.name: instance.event_log_storage.get_asset_check_execution_history(k, limit=100) for k in keys}
 
 
 def test_every_per_frame_labeling_asset_has_a_check() -> None:
@@ -39,12 +44,18 @@ def test_checks_pass_on_fresh_labels_and_fail_on_corrupted_ones(tmp_path: Path) 
                    seed=0, name="synth-0000")
     with dg.instance_for_test() as instance:
         run_scenes(instance, logs, labels, resources=MODELS, log_level="WARNING")
+        # the scene run resolved every check it ran (the UI shows a result, not PLANNED), once per run
+        stored = _stored(instance)
+        assert {name for name, runs in stored.items() if runs} == {k.name for c in ASSET_CHECKS for k in c.check_keys}
+        assert all(len(runs) == 1 and runs[0].status.value == "SUCCEEDED" for runs in stored.values() if runs), \
+            {name: [(r.status.value, r.partition) for r in runs] for name, runs in stored.items()}
         resources = d.build_resources(log_dir=str(logs), label_root=str(labels), **MODELS)
 
         def run_checks() -> dict[str, dg.AssetCheckEvaluation]:
             selection = dg.AssetSelection.checks(*FRAME_CHECKS)
+            # the checks alone run unpartitioned (as the UI's "execute checks"): every stored frame
             result = dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources,
-                                    tags=scene_frame_range_tags("synth-0000", 2), raise_on_error=False)
+                                    raise_on_error=False)
             return _results(result)
 
         fresh = run_checks()
@@ -76,6 +87,13 @@ def test_checks_pass_on_fresh_labels_and_fail_on_corrupted_ones(tmp_path: Path) 
         assert after["fused_pseudo_labels_valid"].severity == dg.AssetCheckSeverity.ERROR
         assert after["fused_pseudo_labels_plausible"].severity == dg.AssetCheckSeverity.WARN
         assert "frame 0" in after["nms_cuboids_valid"].description
+        # the instance holds the failed result, naming the failing frame and its box, for the UI
+        latest = _stored(instance)["fused_pseudo_labels_valid"][0]
+        assert latest.status.value == "FAILED"
+        evaluation = latest.event.dagster_event.event_specific_data
+        listed = evaluation.metadata["failed_frames"].value
+        assert list(listed) == ["001|synth-0000"] and "box 0" in listed["001|synth-0000"], listed
+        assert evaluation.metadata["scenes"].value == ["synth-0000"] and evaluation.metadata["frames_checked"].value == 2
         # the size rule reads the configured prior table: a 22 m truck is within 3x of the llm
         # prior (8.0 m) but not of the dataset mean (6.89 m)
         frame0 = store.read("fused_pseudo_labels", "synth-0000", "000")
