@@ -20,6 +20,7 @@ that never resolved; one evaluation per frame would also cost an event per check
 
 
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -28,6 +29,7 @@ import dagster as dg
 import numpy as np
 
 from assets.partitions import SCENES, frame_partition_key
+from assets.timing import COMPUTE_KEY
 from cm3d_pipeline.classes import AGNOSTIC_CLASS, CLASSES
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.failures import FrameFailure
@@ -107,6 +109,7 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
                for name, r in specs.items()])
     def check(context: dg.AssetCheckExecutionContext, sensor_logs: SensorLogStore, label_store: LabelStoreRoot,
               labeling: LabelingSettings):
+        start = time.perf_counter()
         store: LabelStore = label_store.store
         priors = load_shape_priors(labeling.config().lift.shape_priors)  # the table the lifting stage used
         chosen = {k.name: specs[k.name] for k in context.selected_asset_check_keys}
@@ -131,13 +134,14 @@ def _frame_checks(asset: str, rules: list[FrameRule]) -> dg.AssetChecksDefinitio
                 problems = r.rule(value, extra)
                 if problems:
                     failed[name][str(key)] = checks.describe(problems, asset=asset, scene=scene, frame=frame_index(frame or ""))
+        compute_s = round(time.perf_counter() - start, 4)
         for name, r in chosen.items():
             bad = list(failed[name].values())
             yield dg.AssetCheckResult(
                 check_name=name, asset_key=asset, passed=not bad, severity=r.severity,
                 description="; ".join(bad[:3]) + (f"; and {len(bad) - 3} more frames" if len(bad) > 3 else "")
                 if bad else f"{checked} frames valid",
-                metadata={"frames_checked": checked, "frames_failed": len(bad), "frames_failed_alone": damaged,
+                metadata={COMPUTE_KEY: compute_s, "frames_checked": checked, "frames_failed": len(bad), "frames_failed_alone": damaged,
                           "scenes": dg.MetadataValue.json(sorted(scenes)),
                           "failed_frames": dg.MetadataValue.json(dict(list(failed[name].items())[:MAX_LISTED_FRAMES]))})
 

@@ -28,11 +28,18 @@ from resources.sensor_logs import SensorLogStore
 ORACLE_NOTE = "ORACLE: boxes are projected ground truth (ablation / synthetic demo), not detector output"
 
 
-def _frame_metadata(table: pa.Table, backend: str, blind: tuple[str, ...], oracle: bool) -> dict:
+def _frame_metadata(table: pa.Table) -> dict:
+    """What a user reads per frame: its box counts (per class, per camera)."""
     c = counts(table)
-    meta = {"boxes": c["boxes"], "boxes_per_class": dg.MetadataValue.json(c["per_class"]),
-            "boxes_per_camera": dg.MetadataValue.json(c["per_camera"]), "backend": backend,
-            "classes_not_detectable": dg.MetadataValue.json(list(blind)), "oracle": oracle}
+    return {"boxes": c["boxes"], "boxes_per_class": dg.MetadataValue.json(c["per_class"]),
+            "boxes_per_camera": dg.MetadataValue.json(c["per_camera"])}
+
+
+def _run_metadata(backend: str, oracle: bool, blind: tuple[str, ...] | None = None) -> dict:
+    """What is the same for every frame of a run (the model), recorded once as output metadata."""
+    meta: dict = {"backend": backend, "oracle": oracle}
+    if blind is not None:
+        meta["classes_not_detectable"] = dg.MetadataValue.json(list(blind))
     if oracle:
         meta["oracle_note"] = ORACLE_NOTE
     return meta
@@ -72,11 +79,12 @@ def camera_detections(
                 table = tables[index]
                 cam = overlay_camera(table)
                 image = camera_views(log, index, [cam], instances=False)[0].image if cam else None
-                meta = _frame_metadata(table, model.name, model.blind_classes, model.is_oracle)
+                meta = _frame_metadata(table)
                 meta.update(_overlay_metadata(label_store, "camera_detections", scene, index, image, table, cam,
                                               with_masks=False, title=f"{model.name} boxes"))
                 context.add_asset_metadata(meta, partition_key=key)
                 out.values[key] = table
+    context.add_output_metadata(_run_metadata(model.name, model.is_oracle, model.blind_classes))
     return versioned_output(context, out.result(), stage_settings("camera_detections", {"detector": detector, "labeling": labeling}))
 
 
@@ -89,6 +97,7 @@ def camera_masks(
     the image size); the lifting stage erodes it (LiftConfig.erode_masks), the one erosion."""
     model = segmenter.get()
     out = FrameValues(context, "camera_masks")
+    sources: set[str] = set()
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
@@ -101,14 +110,14 @@ def camera_masks(
                 table, images = segmented
                 out.values[key] = table
                 cam = overlay_camera(table)
-                sources = sorted(set(table.column("source").to_pylist()))
-                meta = _frame_metadata(table, model.name, (), "oracle" in sources)
-                meta.update({"detector": ", ".join(sources), "mask_pixels": int(sum(table.column("mask_area").to_pylist()))})
-                del meta["classes_not_detectable"]
+                sources.update(table.column("source").to_pylist())
+                meta = _frame_metadata(table)
+                meta["mask_pixels"] = int(sum(table.column("mask_area").to_pylist()))
                 image = images[cam][0] if cam else None
                 if cam and image is None:  # a segmenter that needs no pixels: decode the one image drawn
                     image = camera_views(log, index, [cam], instances=False)[0].image
                 meta.update(_overlay_metadata(label_store, "camera_masks", scene, index, image,
                                               table, cam, with_masks=True, title=f"{model.name} masks"))
                 context.add_asset_metadata(meta, partition_key=key)
+    context.add_output_metadata({**_run_metadata(model.name, "oracle" in sources), "detector": ", ".join(sorted(sources))})
     return versioned_output(context, out.result(), stage_settings("camera_masks", {"segmenter": segmenter}))

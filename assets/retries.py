@@ -17,6 +17,7 @@ from typing import Any
 
 import dagster as dg
 
+from assets.timing import timed
 from cm3d_pipeline.storage import is_transient
 
 MAX_RETRIES = 3
@@ -47,9 +48,10 @@ def retry_transient(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def io_asset(**asset_kwargs: Any) -> Callable[[Callable[..., Any]], dg.AssetsDefinition]:
-    """`dg.asset(**asset_kwargs)` of an I/O-bound step, retried on transient errors (retry_transient)."""
+    """`dg.asset(**asset_kwargs)` of an I/O-bound step, retried on transient errors (retry_transient),
+    its compute time in its metadata (assets/timing.py)."""
 
     def decorate(fn: Callable[..., Any]) -> dg.AssetsDefinition:
-        return dg.asset(**asset_kwargs)(retry_transient(fn))
+        return dg.asset(**asset_kwargs)(timed(retry_transient(fn)))
 
     return decorate
