@@ -51,12 +51,13 @@ class BevImage:
 
     Attributes:
         rgb: (S, S, 3) uint8 rainbow-coloured log1p(intensity), ground and empty cells black,
-            dilated once (S = config.image_size_px).
+            dilated once (S = config.image_size_px); None when rendered without colour (the
+            "components" backend reads only `occupied`).
         occupied: (S, S) bool non-black pixels (after dilation).
         ground_z_m: the ground height (modal 1 cm bin), LiDAR frame.
     """
 
-    rgb: NDArray
+    rgb: NDArray | None
     occupied: NDArray
     ground_z_m: float
 
@@ -71,17 +72,17 @@ class BevResult:
     reason: str = ""
 
 
-def render_bev(points_lidar: NDArray, config: BevConfig) -> BevImage:
-    """Render (N, >=4) LiDAR-frame points (x, y, z, intensity) into the BEV image."""
+def render_bev(points_lidar: NDArray, config: BevConfig, *, colour: bool = True) -> BevImage:
+    """Render (N, >=4) LiDAR-frame points (x, y, z, intensity) into the BEV image (colour=False: no `rgb`)."""
     s = config.image_size_px
-    pts = np.asarray(points_lidar, dtype=np.float64)
-    if len(pts) == 0:
-        return BevImage(np.zeros((s, s, 3), np.uint8), np.zeros((s, s), bool), 0.0)
-    ground = _ground_height(pts[:, 2], config.ground_bin_m)
-    col = np.floor((pts[:, 0] + config.range_m) / config.cell_m).astype(np.int64)
-    row = np.floor((pts[:, 1] + config.range_m) / config.cell_m).astype(np.int64)
-    inside = (col >= 0) & (col < s) & (row >= 0) & (row < s) & (pts[:, 2] >= ground + config.ground_margin_m)
-    value = np.log1p(np.maximum(pts[inside, 3], 0.0))
+    if len(points_lidar) == 0:
+        return BevImage(np.zeros((s, s, 3), np.uint8) if colour else None, np.zeros((s, s), bool), 0.0)
+    x, y, z, intensity = (np.asarray(points_lidar[:, i], dtype=np.float64) for i in range(4))  # the columns used, not all
+    ground = _ground_height(z, config.ground_bin_m)
+    col = np.floor((x + config.range_m) / config.cell_m).astype(np.int64)
+    row = np.floor((y + config.range_m) / config.cell_m).astype(np.int64)
+    inside = (col >= 0) & (col < s) & (row >= 0) & (row < s) & (z >= ground + config.ground_margin_m)
+    value = np.log1p(np.maximum(intensity[inside], 0.0))
     span = value.max() - value.min() if len(value) else 0.0
     level = np.zeros(len(value)) if span <= 0 else (value - value.min()) / span
     grey = np.zeros((s, s), np.uint8)
@@ -90,15 +91,31 @@ def render_bev(points_lidar: NDArray, config: BevConfig) -> BevImage:
     kernel = np.ones((config.dilation_px, config.dilation_px), np.uint8)
     grey = cv2.dilate(grey, kernel, iterations=1)
     occupied = grey > 0
+    if not colour:
+        return BevImage(None, occupied, ground)
     rgb = cv2.applyColorMap(grey, cv2.COLORMAP_RAINBOW)[:, :, ::-1].copy()
     rgb[~occupied] = 0
     return BevImage(rgb, occupied, ground)
 
 
+_MAX_HISTOGRAM_BINS = 1 << 22  # a wider height span (outliers km away) counts its bins with np.unique
+
+
 def _ground_height(z: NDArray, bin_m: float) -> float:
-    """The modal height of the points in bins of bin_m (the ground, for a driving scene)."""
+    """The modal height of the points in bins of bin_m (the ground, for a driving scene); ties: the lowest bin.
+
+    One bincount over the span of bins instead of np.unique's sort; the same bin wins.
+    """
     bins = np.floor(z / bin_m).astype(np.int64)
-    values, counts = np.unique(bins, return_counts=True)
+    lo = int(bins.min())
+    if int(bins.max()) - lo >= _MAX_HISTOGRAM_BINS:
+        return _ground_height_reference(z, bin_m)
+    return float((lo + int(np.argmax(np.bincount(bins - lo)))) * bin_m)
+
+
+def _ground_height_reference(z: NDArray, bin_m: float) -> float:
+    """_ground_height through np.unique's sort (its test oracle and the benchmark's reference)."""
+    values, counts = np.unique(np.floor(z / bin_m).astype(np.int64), return_counts=True)
     return float(values[np.argmax(counts)] * bin_m)
 
 
@@ -231,13 +248,13 @@ def bev_boxes(points_lidar: NDArray, T_global_from_lidar: NDArray, config: BevCo
     backend = "sam3d" if config.backend == "sam" else "bev_components"
     if len(points_lidar) == 0:
         return BevResult(empty_boxes(), backend, 0, "no_lidar_points")
-    bev = render_bev(points_lidar, config)
+    bev = render_bev(points_lidar, config, colour=segmenter is not None and config.backend == "sam")
     groups, scores = sam_masks(bev, segmenter, config) if segmenter is not None and config.backend == "sam" else component_masks(bev)
     rect = rectangles(groups, config)
     area, aspect = rect[:, 2] * rect[:, 3], rect[:, 2] / np.maximum(rect[:, 3], 1e-9)
     ok = (area >= config.min_area_m2) & (area <= config.max_area_m2) & (aspect >= config.min_aspect) & (aspect <= config.max_aspect)
     rect, scores = rect[ok], np.where(np.isnan(scores), rect[:, 5], scores)[ok] if len(rect) else scores
-    bottom, height = _heights(np.asarray(points_lidar, np.float64), rect)
+    bottom, height = _heights(np.asarray(points_lidar[:, :3], np.float64), rect)
     tall = height > config.min_height_m
     rect, scores, bottom, height = rect[tall], scores[tall], bottom[tall], height[tall]
     if len(rect) == 0:
@@ -252,13 +269,34 @@ def bev_boxes(points_lidar: NDArray, T_global_from_lidar: NDArray, config: BevCo
 
 
 def _heights(points: NDArray, rect: NDArray) -> tuple[NDArray, NDArray]:
-    """Bottom (min z) and height (max z - min z) of the points inside each rotated rectangle."""
+    """Bottom (min z) and height (max z - min z) of the (N, >=3) points inside each rotated rectangle.
+
+    The points are sorted by x once (any order among equal x: min and max do not depend on it).
+    """
     bottom, height = np.zeros(len(rect)), np.zeros(len(rect))
     if len(rect) == 0:
         return bottom, height
+    points = points[np.argsort(points[:, 0])]
+    xs = points[:, 0]
+    for i, (cx, cy, length, width, yaw, _) in enumerate(rect):  # one step per rectangle
+        r = np.hypot(length, width) / 2
+        lo, hi = np.searchsorted(xs, [cx - r, cx + r])
+        p = points[lo:hi]
+        dx, dy = p[:, 0] - cx, p[:, 1] - cy
+        c, s = np.cos(yaw), np.sin(yaw)
+        inside = (np.abs(c * dx + s * dy) <= length / 2) & (np.abs(-s * dx + c * dy) <= width / 2)
+        if inside.any():
+            z = p[inside, 2]
+            bottom[i], height[i] = z.min(), z.max() - z.min()
+    return bottom, height
+
+
+def _heights_reference(points: NDArray, rect: NDArray) -> tuple[NDArray, NDArray]:
+    """_heights with a stable sort and one gather per rectangle (its test oracle and the benchmark's reference)."""
+    bottom, height = np.zeros(len(rect)), np.zeros(len(rect))
     order = np.argsort(points[:, 0], kind="stable")
     xs = points[order, 0]
-    for i, (cx, cy, length, width, yaw, _) in enumerate(rect):  # one step per rectangle
+    for i, (cx, cy, length, width, yaw, _) in enumerate(rect):
         r = np.hypot(length, width) / 2
         lo, hi = np.searchsorted(xs, [cx - r, cx + r])
         p = points[order[lo:hi]]
@@ -266,6 +304,5 @@ def _heights(points: NDArray, rect: NDArray) -> tuple[NDArray, NDArray]:
         c, s = np.cos(yaw), np.sin(yaw)
         inside = (np.abs(c * dx + s * dy) <= length / 2) & (np.abs(-s * dx + c * dy) <= width / 2)
         if inside.any():
-            z = p[inside, 2]
-            bottom[i], height[i] = z.min(), z.max() - z.min()
+            bottom[i], height[i] = p[inside, 2].min(), p[inside, 2].max() - p[inside, 2].min()
     return bottom, height

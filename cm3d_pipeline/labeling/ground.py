@@ -11,8 +11,11 @@ height). The grid is square cells of `cell_m` in the frame of the points given (
 3. empty cells take the value of the nearest ground cell; a frame without any point gives
    no grid (callers fall back to the lowest point of each object).
 
-Everything is vectorised over points and cells (one sort, one percentile filter, one distance
-transform); a 90k-point, 60 x 60 m keyframe takes a few milliseconds.
+Everything is vectorised over points and cells (one sort, one neighbourhood percentile, one
+distance transform); a 90k-point, 60 x 60 m keyframe takes a few milliseconds. The percentile of
+step 2 is computed only at the measured cells (`_local_percentile`, a few per cent of the grid):
+the same values as scipy's percentile_filter over the whole grid (`estimate_ground_reference`,
+the test oracle), whose 160 x 160 pass cost more than the rest of the estimate.
 """
 
 from __future__ import annotations
@@ -77,19 +80,43 @@ def estimate_ground(points: NDArray, config: GroundConfig) -> GroundGrid | None:
     The grid covers the points within `config.range_m` of their xy median (so one far outlier
     cannot make it huge).
     """
+    x, y, z = _finite_columns(points)
+    if len(x) == 0:
+        return None
+    centre = np.array([np.median(x), np.median(y)])
+    near = (np.abs(x - centre[0]) <= config.range_m) & (np.abs(y - centre[1]) <= config.range_m)
+    if not near.all():
+        x, y, z = x[near], y[near], z[near]
+    origin = centre - config.range_m
+    side = max(1, int(np.ceil(2 * config.range_m / config.cell_m)))
+    col = np.clip(np.floor((x - origin[0]) / config.cell_m).astype(np.int64), 0, side - 1)
+    row = np.clip(np.floor((y - origin[1]) / config.cell_m).astype(np.int64), 0, side - 1)
+    low = _cell_quantile(row * side + col, z, config.quantile, side * side)
+    measured = np.isfinite(low)
+    if config.max_step_m < np.inf and measured.any():
+        filled = _fill_nearest(low, measured).reshape(side, side)
+        at = np.flatnonzero(measured)
+        local = _local_percentile(filled, at, LOCAL_PERCENTILE, config.window_cells)
+        measured[at[low[at] > local + config.max_step_m]] = False
+    if not measured.any():
+        return None
+    heights = _fill_nearest(low, measured)
+    return GroundGrid(origin, config.cell_m, heights.reshape(side, side), measured.reshape(side, side), config.margin_m)
+
+
+def estimate_ground_reference(points: NDArray, config: GroundConfig) -> GroundGrid | None:
+    """The straightforward estimate_ground (scipy's percentile filter over the whole grid): its test oracle."""
     pts = np.asarray(points, dtype=np.float64)
     pts = pts[np.all(np.isfinite(pts[:, :3]), axis=1)] if len(pts) else pts
     if len(pts) == 0:
         return None
     centre = np.median(pts[:, :2], axis=0)
-    near = np.all(np.abs(pts[:, :2] - centre) <= config.range_m, axis=1)
-    pts = pts[near]
+    pts = pts[np.all(np.abs(pts[:, :2] - centre) <= config.range_m, axis=1)]
     origin = centre - config.range_m
     side = max(1, int(np.ceil(2 * config.range_m / config.cell_m)))
     col = np.clip(np.floor((pts[:, 0] - origin[0]) / config.cell_m).astype(np.int64), 0, side - 1)
     row = np.clip(np.floor((pts[:, 1] - origin[1]) / config.cell_m).astype(np.int64), 0, side - 1)
-    cell = row * side + col
-    low = _cell_quantile(cell, pts[:, 2], config.quantile, side * side)
+    low = _cell_quantile(row * side + col, pts[:, 2], config.quantile, side * side)
     measured = np.isfinite(low)
     if config.max_step_m < np.inf and measured.any():
         filled = _fill_nearest(low, measured).reshape(side, side)
@@ -99,6 +126,33 @@ def estimate_ground(points: NDArray, config: GroundConfig) -> GroundGrid | None:
         return None
     heights = _fill_nearest(low, measured)
     return GroundGrid(origin, config.cell_m, heights.reshape(side, side), measured.reshape(side, side), config.margin_m)
+
+
+def _finite_columns(points: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """x, y, z (float64) of the (N, >=3) points whose three coordinates are finite (no copy when all are)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 0:
+        return pts[:0, 0], pts[:0, 0], pts[:0, 0]
+    if not np.isfinite(pts[:, :3]).all():
+        pts = pts[np.all(np.isfinite(pts[:, :3]), axis=1)]
+    return pts[:, 0], pts[:, 1], pts[:, 2]
+
+
+def _local_percentile(grid: NDArray, at: NDArray, percentile: float, size: int) -> NDArray:
+    """(K,) ndimage.percentile_filter(grid, percentile, size, mode="nearest") at the flat cells `at`.
+
+    Each window's values are gathered (edges clamped, as mode "nearest") and the element of
+    scipy's rank int(size^2 * percentile / 100) selected: the same element the full filter picks.
+    """
+    h, w = grid.shape
+    rank = int(float(size * size) * percentile / 100.0)
+    rank = min(rank, size * size - 1)
+    r, c = np.divmod(at, w)
+    offsets = np.arange(size) - size // 2
+    rows = np.clip(r[:, None] + offsets, 0, h - 1)  # (K, size)
+    cols = np.clip(c[:, None] + offsets, 0, w - 1)
+    window = grid[rows[:, :, None], cols[:, None, :]].reshape(len(at), size * size)
+    return np.partition(window, rank, axis=1)[:, rank]
 
 
 def _cell_quantile(cell: NDArray, z: NDArray, q: float, num_cells: int) -> NDArray:
@@ -117,7 +171,7 @@ def _cell_quantile(cell: NDArray, z: NDArray, q: float, num_cells: int) -> NDArr
     starts = np.cumsum(counts) - counts
     has = counts > 0
     pick = starts[has] + np.floor(q * (counts[has] - 1)).astype(np.int64)
-    out[has] = z[order][pick]
+    out[has] = z[order[pick]]
     return out
 
 

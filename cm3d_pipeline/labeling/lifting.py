@@ -165,7 +165,8 @@ class ObjectPoints:
 
     Attributes:
         seed: (3,) medoid of the (motion-compensated) points.
-        bottom: box bottom height: the ground under the seed, else the lowest point.
+        bottom: the lowest of those points (the box bottom without a ground grid; with one,
+            cuboids_from_point_groups puts the box on the ground under the seed instead).
         fit_xy: (M, 2) the points the shape fit uses (near the seed).
         motion: the object's estimated motion.
     """
@@ -177,17 +178,19 @@ class ObjectPoints:
 
 
 def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPoints | None", lwh: NDArray,
-                   ground: GroundGrid | None, motion_config: MotionConfig | None, config: LiftConfig) -> ObjectPoints:
+                   ground: GroundGrid | None, motion_config: MotionConfig | None, config: LiftConfig, *,
+                   off_ground: NDArray | None = None) -> ObjectPoints:
     """Seed, bottom, fit points and motion of one object from its masked points (N, 3), global.
 
     Ground points (below ground + margin) are dropped first unless that leaves none. With
     motion on, the keyframe points near their median (mask leakage onto the background left
     out) are matched to the past sweeps, and the past points are moved to the keyframe time
-    before the medoid.
+    before the medoid. off_ground: (N,) ground.off_ground(points) when the caller has it (one
+    pass over the frame's points instead of one per object).
     """
     p = points
     if ground is not None:
-        keep = ground.off_ground(p)
+        keep = ground.off_ground(p) if off_ground is None else off_ground
         if keep.any():
             p, lag = p[keep], (lag[keep] if lag is not None else None)
     radius = float(np.hypot(lwh[0], lwh[1])) / 2 + config.fit_radius_m
@@ -206,8 +209,7 @@ def measure_object(cls: str, points: NDArray, lag: NDArray | None, past: "PastPo
             p = p.copy()
             p[:, :2] = compensate(p[:, :2], lag, motion.velocity)
     seed = _medoid(p, config)
-    bottom = float(ground.height_at(seed[None, :2])[0]) if ground is not None else float(p[:, 2].min())
-    return ObjectPoints(seed, bottom, _near(p, seed, radius)[:, :2], motion)
+    return ObjectPoints(seed, float(p[:, 2].min()), _near(p, seed, radius)[:, :2], motion)
 
 
 def _sideways(now_xy: NDArray, motion: ObjectMotion, lwh: NDArray, config: MotionConfig) -> bool:
@@ -234,13 +236,18 @@ def _near(p: NDArray, centre: NDArray, radius: float) -> NDArray:
 
 
 class PastPoints:
-    """The non-ground points of the other sweeps (time lag != 0), sorted by x for radius queries."""
+    """The non-ground points of the other sweeps (time lag != 0), sorted by x for radius queries.
 
-    def __init__(self, points_global: NDArray, lag: NDArray, ground: GroundGrid | None) -> None:
+    The order among equal x does not matter: `near` feeds a raster of counts.
+    """
+
+    def __init__(self, points_global: NDArray, lag: NDArray, ground: GroundGrid | None, *,
+                 off_ground: NDArray | None = None) -> None:
+        """off_ground: (N,) ground.off_ground(points_global) when the caller has it."""
         past = np.abs(lag) >= 1e-4
         if ground is not None:
-            past &= ground.off_ground(points_global)
-        order = np.argsort(points_global[past, 0], kind="stable")
+            past &= ground.off_ground(points_global) if off_ground is None else off_ground
+        order = np.argsort(points_global[past, 0])
         self.xy = points_global[past, :2][order]
         self.lag = lag[past][order]
         self.max_lag_s = float(np.abs(self.lag).max()) if len(self.lag) else 0.0
@@ -318,11 +325,14 @@ def cuboids_from_point_groups(
     pts = np.asarray(points_global, dtype=np.float64)[:, :3]
     lag = None if time_lag is None else np.asarray(time_lag, dtype=np.float64)
     lwh = priors.lwh(classes)
-    past = PastPoints(pts, lag, ground) if motion is not None and lag is not None else None
-    objects = [measure_object(classes[i], pts[g], None if lag is None else lag[g], past, lwh[i], ground, motion, config)
+    off = ground.off_ground(pts) if ground is not None else None  # once per frame, not per object
+    past = PastPoints(pts, lag, ground, off_ground=off) if motion is not None and lag is not None else None
+    objects = [measure_object(classes[i], pts[g], None if lag is None else lag[g], past, lwh[i], ground, motion, config,
+                              off_ground=None if off is None else off[g])
                for i, g in enumerate(groups)]
     seeds = np.array([o.seed for o in objects])
-    bottoms = np.array([o.bottom for o in objects])
+    # the ground under each seed, one lookup for the frame; without a grid the lowest point
+    bottoms = ground.height_at(seeds[:, :2]) if ground is not None else np.array([o.bottom for o in objects])
     velocity = np.array([o.motion.velocity for o in objects])
     yaw, sources = assign_headings(classes, seeds[:, :2], lane_index, config)
     if config.heading_fit:

@@ -46,15 +46,19 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
         raise Cm3dError("medoid: points contain NaN or inf")
     if len(pts) == 1:
         return 0
-    idx = subsample_indices(len(pts), max_points, seed=seed) if max_points else np.arange(len(pts))
-    sub = pts[idx]
+    idx = subsample_indices(len(pts), max_points, seed=seed) if max_points and len(pts) > max_points else None
+    sub = pts if idx is None else pts[idx]
     # Centre before casting to float32 so global coordinates (hundreds of metres) keep cm precision.
     t = torch.from_numpy((sub - sub.mean(axis=0)).astype(np.float32))
-    sums = torch.empty(len(t), dtype=torch.float32)
-    for r0 in range(0, len(t), chunk_rows):
-        block = t[r0:r0 + chunk_rows]
-        sums[r0:r0 + len(block)] = torch.cdist(block, t).sum(dim=1)
-    return int(idx[int(torch.argmin(sums))])
+    if len(t) <= chunk_rows:  # one block: the same cdist and sum as the loop below
+        best = int(torch.argmin(torch.cdist(t, t).sum(dim=1)))
+    else:
+        sums = torch.empty(len(t), dtype=torch.float32)
+        for r0 in range(0, len(t), chunk_rows):
+            block = t[r0:r0 + chunk_rows]
+            sums[r0:r0 + len(block)] = torch.cdist(block, t).sum(dim=1)
+        best = int(torch.argmin(sums))
+    return best if idx is None else int(idx[best])
 
 
 def medoid_index_dense(points: NDArray) -> int:
