@@ -14,15 +14,28 @@ for `dagster dev`.
 - DAGSTER_EVENT_BATCH_SIZE=100: a step's materializations are written through
   `store_event_batch`, which the Postgres event log turns into one multi-row INSERT (dagster PR
   #19862); the SQLite event log writes them one by one either way.
+
+And one switch on the instance object (`pooled_connections`): Dagster's Postgres storages open a
+new connection for every query (SQLAlchemy NullPool, so that many processes hold none open);
+cm3d's local runs write thousands of events from one process, so they keep a small pool open
+instead, as Dagster's webserver does (`DagsterInstance.optimize_for_webserver`). Run workers and
+step processes the daemon starts build their own instance and keep NullPool: put PgBouncer in
+front of Postgres for those (docs/deploy.md).
 """
 
 from __future__ import annotations
 
 import os
+import weakref
+
+import dagster as dg
 
 PLANNED_SUBSET_ENV = "DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS"
 EVENT_BATCH_ENV = "DAGSTER_EVENT_BATCH_SIZE"
 SWITCHES = {PLANNED_SUBSET_ENV: "1", EVENT_BATCH_ENV: "100"}
+POOL_RECYCLE_S = 3600  # reconnect after an hour (a server or proxy may drop idle connections)
+POOL_OVERFLOW = 4  # connections beyond the pooled one while several are in use at once
+_pooled: "weakref.WeakSet[dg.DagsterInstance]" = weakref.WeakSet()
 
 
 def cheap_bookkeeping() -> dict[str, str]:
@@ -30,3 +43,12 @@ def cheap_bookkeeping() -> dict[str, str]:
     for name, value in SWITCHES.items():
         os.environ.setdefault(name, value)
     return {name: os.environ[name] for name in SWITCHES}
+
+
+def pooled_connections(instance: dg.DagsterInstance) -> None:
+    """Keep `instance`'s database connections open across this process's runs (once per instance;
+    Postgres: a pool of one plus POOL_OVERFLOW, no statement timeout; SQLite: nothing changes)."""
+    if instance in _pooled:
+        return
+    instance.optimize_for_webserver(statement_timeout=0, pool_recycle=POOL_RECYCLE_S, max_overflow=POOL_OVERFLOW)
+    _pooled.add(instance)

@@ -21,7 +21,7 @@ from assets.run_order import ROLLUP_JOB, SUMMARY_JOB, scene_requests
 from assets.training import stage_run_requests
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.orchestration import definitions as d
-from cm3d_pipeline.orchestration.bookkeeping import cheap_bookkeeping
+from cm3d_pipeline.orchestration.bookkeeping import cheap_bookkeeping, pooled_connections
 from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -58,6 +58,7 @@ def materialize_selection(instance: dg.DagsterInstance, selection: list, resourc
     """One in-process run of `selection` among the code location's assets and checks, as the job of
     that selection runs it (kwargs: partition_key, tags, run_config)."""
     cheap_bookkeeping()
+    pooled_connections(instance)
     return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources, **kwargs)
 
 
@@ -173,6 +174,7 @@ def run_training_chain(
     res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
     everything = d.LABELING_ASSETS + graph.assets
     cheap_bookkeeping()
+    pooled_connections(instance)
     chain = f"local-{int(time.time())}"
     results = []
     for stage in graph.stages:

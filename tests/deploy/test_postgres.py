@@ -115,3 +115,26 @@ def test_the_discovery_sensor_reads_its_cursor_back_after_a_daemon_restart(
     cursors = [json.loads(body).get("cursor") for (body,) in rows]
     latest = next(json.loads(c) for c in cursors if c and "extra-0002" in c)
     assert sorted(latest) == ["extra-0002", *SCENES]
+
+
+def test_local_runs_keep_a_pooled_connection_instead_of_one_per_query(demo: dict, postgres: PostgresServer, tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """Dagster's Postgres storages open a connection per query (NullPool); cm3d's local runs pool
+    them (bookkeeping.pooled_connections), so a connection stays open between the runs' events."""
+    from cm3d_pipeline.orchestration.local_runs import run_scenes
+    from resources.models import Detector2D, Segmenter
+
+    db = "cm3d_pool"
+    postgres.create_database(db)
+    instance = pg_instance(postgres, db, instance_home(tmp_path / "home"), monkeypatch)
+    others = f"SELECT count(*) FROM pg_stat_activity WHERE datname = '{db}' AND pid <> pg_backend_pid()"
+    instance.get_runs()  # a query through the unpooled storage leaves nothing open
+    assert postgres.query(db, others) == [(0,)]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shutil.copy(demo["out"] / "logs" / "synth-0000.mcap", logs / "synth-0000.mcap")
+    results = run_scenes(instance, logs, tmp_path / "labels", resources={"detector": Detector2D(backend="oracle"),
+                                                                          "segmenter": Segmenter(backend="box")}, log_level="CRITICAL")
+    assert [r.error for r in results] == [None]
+    assert postgres.query(db, others)[0][0] >= 1  # held by the pool for the next run
+    assert instance.get_materialized_partitions(dg.AssetKey("fused_pseudo_labels")) == {"000|synth-0000", "001|synth-0000"}
