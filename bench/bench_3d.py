@@ -17,7 +17,7 @@ interleaved in one run. Reference: the straightforward versions kept beside the 
 their test oracles (motion.estimate_motion_reference, shape_fit.lshape_axes_reference,
 ground.estimate_ground_reference, bev._ground_height_reference / _heights_reference, the BEV
 rendered in colour); the smaller savings (ground mask once per frame, one ground lookup for all
-box bottoms, medoid and quantile overheads, the projection without its NaN fill) are in both, so
+box bottoms, medoid and quantile overheads, the projection's column-wise division) are in both, so
 the reference understates the old cost a little. Both paths must give identical boxes
 ("identical"). One torch/BLAS thread. Writes bench/results/labeling_3d.json.
 
@@ -31,9 +31,8 @@ import contextlib
 import dataclasses
 import sys
 import tempfile
-import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 from unittest import mock
 
 import numpy as np
@@ -102,10 +101,10 @@ def asset_frames(num_keyframes: int, repeats: int) -> dict:
             for _ in range(repeats):  # interleaved, so load from other processes hits both paths alike
                 for i in range(num_keyframes):
                     with reference_paths():
-                        best["cuboids_ref"][i] = min(best["cuboids_ref"][i], _seconds(lambda: cuboids(i)))
-                        best["bev_ref"][i] = min(best["bev_ref"][i], _seconds(lambda: lidar_boxes(i)))
-                    best["cuboids"][i] = min(best["cuboids"][i], _seconds(lambda: cuboids(i)))
-                    best["bev"][i] = min(best["bev"][i], _seconds(lambda: lidar_boxes(i)))
+                        best["cuboids_ref"][i] = min(best["cuboids_ref"][i], best_of(repeats=1, fn=lambda: cuboids(i)))
+                        best["bev_ref"][i] = min(best["bev_ref"][i], best_of(repeats=1, fn=lambda: lidar_boxes(i)))
+                    best["cuboids"][i] = min(best["cuboids"][i], best_of(repeats=1, fn=lambda: cuboids(i)))
+                    best["bev"][i] = min(best["bev"][i], best_of(repeats=1, fn=lambda: lidar_boxes(i)))
             from_log = np.mean([best_of(lambda: FrameGeometry.from_log(log, i), repeats=repeats)
                                 for i in range(num_keyframes)])
     stats = {k: {"mean": float(v.mean() * 1e3), "max": float(v.max() * 1e3)} for k, v in best.items()}
@@ -118,12 +117,6 @@ def asset_frames(num_keyframes: int, repeats: int) -> dict:
         "speedup": {"frame_cuboids": stats["cuboids_ref"]["mean"] / stats["cuboids"]["mean"],
                     "bev_boxes": stats["bev_ref"]["mean"] / stats["bev"]["mean"]},
     }
-
-
-def _seconds(fn: Callable[[], object]) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
 
 
 def main() -> None:

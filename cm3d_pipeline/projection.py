@@ -25,10 +25,14 @@ def project_points(points_camera: NDArray, K: NDArray) -> tuple[NDArray, NDArray
     """
     pts = np.asarray(points_camera, dtype=np.float64)[:, :3]
     depth = pts[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = pts @ np.asarray(K, dtype=np.float64).T
-        uv = uvw[:, :2] / uvw[:, 2:3]
-    uv[depth <= 0] = np.nan
+    uvw = pts @ np.asarray(K, dtype=np.float64).T
+    uv = np.empty((len(pts), 2))
+    with np.errstate(divide="ignore", invalid="ignore"):  # column by column: the same quotients, no strided (N, 2) division
+        np.divide(uvw[:, 0], uvw[:, 2], out=uv[:, 0])
+        np.divide(uvw[:, 1], uvw[:, 2], out=uv[:, 1])
+    behind = depth <= 0
+    if behind.any():
+        uv[behind] = np.nan
     return uv, depth
 
 

@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from assets.partitions import FRAMES, SCENES, register_scene_partitions
     from assets.run_order import frames_target, scene_target
     from cm3d_pipeline.orchestration import definitions as d
-    from cm3d_pipeline.orchestration.local_runs import materialize_selection
+    from cm3d_pipeline.orchestration.local_runs import materialize_selection, quiet_run_config
     from cm3d_pipeline.orchestration.quiet import instance_home
     from cm3d_pipeline.scenes import select_scenes
     from cm3d_pipeline.sensors.reader import SceneLog
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         with SceneLog(found[scene].path) as log:
             counts[scene] = log.num_keyframes
     resources = d.build_resources()
-    quiet = {"loggers": {"console": {"config": {"log_level": "DEBUG" if args.verbose else "WARNING"}}}}
+    quiet = quiet_run_config("DEBUG" if args.verbose else "WARNING")
     with dg.DagsterInstance.get() as instance:  # disposed on return: no storage work left at exit
         register_scene_partitions(instance, counts)
         for scene in scenes:

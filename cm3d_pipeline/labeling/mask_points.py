@@ -97,13 +97,8 @@ def visible_pixels(points_global: NDArray, camera: CameraInfo, T_global_from_ego
         abs_max = float(np.abs(pts).max(initial=0.0))
     scale = abs_max * float(np.abs(T[2, :3]).sum()) + abs(float(T[2, 3])) + 1.0
     front = np.flatnonzero(depth > min_depth_m - 1e-9 * scale)
-    # points_to_pixels' arithmetic (same products and divisions), without its NaN fill and (N, 2) division
-    cam = np.take(pts, front, axis=0) @ T[:3, :3].T + T[:3, 3]
-    uvw = cam @ np.asarray(camera.K, dtype=np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-        vis = (cam[:, 2] > min_depth_m) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    return front[vis], np.stack([u[vis], v[vis]], axis=1)
+    uv, _, vis = points_to_pixels(np.take(pts, front, axis=0), camera, T_global_from_ego_at_camera, min_depth_m=min_depth_m)
+    return front[vis], uv[vis]
 
 
 def _mask_rows(masks: pa.Table) -> tuple[list[int], list[int], NDArray, NDArray]:
