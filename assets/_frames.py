@@ -1,7 +1,8 @@
 """Helpers shared by per-frame assets: which requested frames exist, their keys, and frames that fail alone."""
 
+import weakref
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import dagster as dg
@@ -17,6 +18,42 @@ from resources.label_store import split_partition_key
 # A per-frame input: partition key -> the upstream value, or its FrameFailure (typed Any for Dagster's check).
 FrameInputs = dict[str, Any]
 
+# The run's partition keys per step context: Dagster resolves the run's key range against the
+# instance's dynamic partitions on every `partition_keys` read (a few queries; ~27 ms on SQLite).
+_RUN_KEYS: "weakref.WeakKeyDictionary[dg.AssetExecutionContext, dict[str, None]]" = weakref.WeakKeyDictionary()
+
+
+def run_partition_keys(context: dg.AssetExecutionContext) -> dict[str, None]:
+    """The partition keys this run targets, in Dagster's order (a dict, for quick membership), resolved once per step."""
+    keys = _RUN_KEYS.get(context)
+    if keys is None:
+        keys = _RUN_KEYS[context] = dict.fromkeys(str(k) for k in context.partition_keys)
+    return keys
+
+
+def add_frame_metadata(context: dg.AssetExecutionContext, key: str, metadata: Mapping[str, Any]) -> None:
+    """`context.add_asset_metadata(metadata, partition_key=key)` without re-resolving the run's range per call.
+
+    Dagster's public call checks `key` against the run's partition range by re-resolving that
+    range on the instance each time (28 ms per call on SQLite, two calls per frame in the 2D
+    stages: bench/results/pipeline.json). This checks against the keys resolved once per step and
+    hands the metadata to the step's accumulator, as the public call does after its check; a
+    Dagster without that accumulator gets the public call.
+
+    Raises:
+        PartitionError: `key` is not one of the run's partitions.
+    """
+    if key not in run_partition_keys(context):
+        raise PartitionError(key, "metadata for a partition this run does not target")
+    step = getattr(context.op_execution_context, "_step_execution_context", None)
+    accumulator = getattr(step, "_metadata_accumulator", None)
+    if accumulator is None or not hasattr(accumulator, "with_additional_asset_metadata"):
+        context.add_asset_metadata(metadata, partition_key=key)
+        return
+    step._metadata_accumulator = accumulator.with_additional_asset_metadata(  # type: ignore[union-attr]
+        asset_key=context.assets_def.key, partition_key=key, metadata=metadata)
+
+
 def frames_by_scene(context: dg.AssetExecutionContext, manifests: dict[str, dict]) -> dict[str, list[tuple[str, int]]]:
     """Requested partitions grouped by scene as (partition key, keyframe index), existing frames only.
 
@@ -27,7 +64,7 @@ def frames_by_scene(context: dg.AssetExecutionContext, manifests: dict[str, dict
         PartitionError: a single requested partition names a frame its scene does not have, or
             a scene has no manifest.
     """
-    keys = list(context.partition_keys)
+    keys = list(run_partition_keys(context))
     grouped: dict[str, list[tuple[str, int]]] = defaultdict(list)
     skipped = []
     for key in keys:
@@ -105,10 +142,10 @@ class FrameValues:
         self.values[key] = failure
         where = "" if failure.stage == self.stage else f" (upstream: {failure.stage})"
         self.context.log.error(f"{self.stage}: keyframe {key} failed alone{where}: {failure.error}")
-        self.context.add_asset_metadata({
+        add_frame_metadata(self.context, key, {
             "failed": True, "failed_stage": failure.stage, "error": failure.error, "file": failure.file,
             "topic": failure.topic, "timestamp_ns": -1 if failure.timestamp_ns is None else failure.timestamp_ns,
-        }, partition_key=key)
+        })
 
     def result(self) -> dict[str, Any]:
         """The values, with a `failed_frames` entry in the output metadata.

@@ -10,13 +10,13 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from assets._frames import FrameInputs, FrameValues, frames_by_scene
+from assets._frames import FrameInputs, FrameValues, add_frame_metadata, frames_by_scene
 from assets.partitions import frame_asset
 from assets.placement import GPU_OP_TAGS, GPU_POOL
 from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.atomic import atomic_write
 from cm3d_pipeline.errors import Cm3dError, PartitionError
-from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
+from cm3d_pipeline.labeling.detectors import detect_keyframes
 from cm3d_pipeline.labeling.overlay import counts, markdown_image, overlay_camera, overlay_image, png_bytes, thumbnail
 from cm3d_pipeline.labeling.segmenters import segment_frame_detections
 from cm3d_pipeline.scenes import frame_key
@@ -78,11 +78,11 @@ def camera_detections(
                     continue
                 table = tables[index]
                 cam = overlay_camera(table)
-                image = camera_views(log, index, [cam], instances=False)[0].image if cam else None
+                image = log.decode_image(log.camera_image(index, cam)) if cam else None
                 meta = _frame_metadata(table)
                 meta.update(_overlay_metadata(label_store, "camera_detections", scene, index, image, table, cam,
                                               with_masks=False, title=f"{model.name} boxes"))
-                context.add_asset_metadata(meta, partition_key=key)
+                add_frame_metadata(context, key, meta)
                 out.values[key] = table
     context.add_output_metadata(_run_metadata(model.name, model.is_oracle, model.blind_classes))
     return versioned_output(context, out.result(), stage_settings("camera_detections", {"detector": detector, "labeling": labeling}))
@@ -115,9 +115,9 @@ def camera_masks(
                 meta["mask_pixels"] = int(sum(table.column("mask_area").to_pylist()))
                 image = images[cam][0] if cam else None
                 if cam and image is None:  # a segmenter that needs no pixels: decode the one image drawn
-                    image = camera_views(log, index, [cam], instances=False)[0].image
+                    image = log.decode_image(log.camera_image(index, cam))
                 meta.update(_overlay_metadata(label_store, "camera_masks", scene, index, image,
                                               table, cam, with_masks=True, title=f"{model.name} masks"))
-                context.add_asset_metadata(meta, partition_key=key)
+                add_frame_metadata(context, key, meta)
     context.add_output_metadata({**_run_metadata(model.name, "oracle" in sources), "detector": ", ".join(sorted(sources))})
     return versioned_output(context, out.result(), stage_settings("camera_masks", {"segmenter": segmenter}))

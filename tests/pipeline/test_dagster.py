@@ -304,3 +304,24 @@ def test_a_log_that_stops_growing_while_incomplete_is_rejected_after_the_timeout
     now[0] = 2300.0
     done = _tick(sensor, instance, cursor, logs)
     assert [r.partition_key for r in done.run_requests] == ["stalled"]
+
+
+def test_frame_metadata_lands_per_partition_and_names_a_key_the_run_does_not_target(instance) -> None:
+    from assets._frames import add_frame_metadata
+    from assets.partitions import FRAMES, scene_frame_range_tags
+    from cm3d_pipeline.errors import PartitionError
+
+    @dg.asset(partitions_def=FRAMES, io_manager_key="mem")
+    def per_frame(context):  # unannotated: this module postpones annotations
+        for key in context.partition_keys:
+            add_frame_metadata(context, key, {"frame_of": key.split("|")[0]})
+        with pytest.raises(PartitionError, match="002|scene-x"):
+            add_frame_metadata(context, "002|scene-x", {"frame_of": "002"})
+        return {key: 1 for key in context.partition_keys}
+
+    register_scene_partitions(instance, {"scene-x": 3})
+    result = dg.materialize([per_frame], instance=instance, resources={"mem": dg.InMemoryIOManager()},
+                            tags=scene_frame_range_tags("scene-x", 2))
+    meta = {e.partition: e.event_specific_data.materialization.metadata["frame_of"].value
+            for e in result.get_asset_materialization_events()}
+    assert meta == {"000|scene-x": "000", "001|scene-x": "001"}
