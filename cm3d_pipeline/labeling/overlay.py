@@ -15,9 +15,10 @@ import pyarrow.compute as pc
 from numpy.typing import NDArray
 
 from cm3d_pipeline.classes import CLASS_INDEX
-from cm3d_pipeline.labeling.records import decode_rle
+from cm3d_pipeline.labeling.records import decode_rle_nearest
 
 PREFERRED_CAMERA = "CAM_FRONT"
+OVERLAY_WIDTH_PX = 384  # the per-frame overlay PNG's width
 # One BGR colour per class, in CLASSES order (distinct hues).
 _COLOURS = np.array([[255, 128, 0], [0, 128, 255], [0, 255, 255], [128, 0, 255], [0, 200, 100],
                      [0, 0, 255], [255, 0, 255], [255, 255, 0], [0, 165, 255], [200, 200, 200]], dtype=np.uint8)
@@ -30,7 +31,7 @@ def class_colour(cls: str) -> tuple[int, int, int]:
 
 
 def draw_overlay(image: NDArray, boxes: NDArray, classes: Sequence[str], scores: NDArray | None = None,
-                 masks: NDArray | None = None, *, width_px: int = 384, alpha: float = 0.5, label_min_score: float = 0.3) -> NDArray:
+                 masks: NDArray | None = None, *, width_px: int = OVERLAY_WIDTH_PX, alpha: float = 0.5, label_min_score: float = 0.3) -> NDArray:
     """Masks tinted by class, boxes and labels drawn on a downscaled copy of the image.
 
     Args:
@@ -38,7 +39,8 @@ def draw_overlay(image: NDArray, boxes: NDArray, classes: Sequence[str], scores:
         boxes: (N, 4) float pixels of `image`.
         classes: N class names.
         scores: (N,) scores shown beside the class, or None.
-        masks: (N, H, W) bool, or None for boxes only.
+        masks: (N, H, W) bool, or None for boxes only; masks already at the output size (as
+            `overlay_image` decodes them) are drawn as they are.
         width_px: output width (height keeps the aspect ratio).
         label_min_score: boxes scoring below this are drawn without a label.
 
@@ -47,10 +49,11 @@ def draw_overlay(image: NDArray, boxes: NDArray, classes: Sequence[str], scores:
     """
     h, w = image.shape[:2]
     s = width_px / w
-    out = cv2.resize(image, (width_px, max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    out_h, _ = _overlay_size(h, w, width_px)
+    out = cv2.resize(image, (width_px, out_h), interpolation=cv2.INTER_AREA)
     if masks is not None and len(masks):
         for m, cls in zip(masks, classes):
-            small = cv2.resize(m.astype(np.uint8), (out.shape[1], out.shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+            small = m if m.shape == out.shape[:2] else cv2.resize(m.astype(np.uint8), (out.shape[1], out.shape[0]), interpolation=cv2.INTER_NEAREST) > 0
             out[small] = ((1 - alpha) * out[small] + alpha * np.array(class_colour(cls))).astype(np.uint8)
     for i, (box, cls) in enumerate(zip(np.asarray(boxes).reshape(-1, 4), classes)):
         x1, y1, x2, y2 = (int(round(v * s)) for v in box)
@@ -97,10 +100,17 @@ def overlay_image(image: NDArray, table: pa.Table, camera: str, *, with_masks: b
     rows = table.filter(pc.equal(table.column("camera"), camera))
     boxes = np.stack([rows.column(c).to_numpy() for c in ("x1", "y1", "x2", "y2")], axis=1).reshape(-1, 4)
     masks = None
-    if with_masks:
+    if with_masks and rows.num_rows:
         h, w = image.shape[:2]
-        masks = np.stack([decode_rle(np.asarray(r), h, w) for r in rows.column("mask_rle").to_pylist()]) if rows.num_rows else None
-    return draw_overlay(image, boxes, rows.column("class").to_pylist(), rows.column("score").to_numpy(), masks)
+        out_h, out_w = _overlay_size(h, w, OVERLAY_WIDTH_PX)
+        masks = np.stack([decode_rle_nearest(np.asarray(r), h, w, out_h, out_w) for r in rows.column("mask_rle").to_pylist()])
+    return draw_overlay(image, boxes, rows.column("class").to_pylist(), rows.column("score").to_numpy(), masks,
+                        width_px=OVERLAY_WIDTH_PX)
+
+
+def _overlay_size(height: int, width: int, width_px: int) -> tuple[int, int]:
+    """(height, width) of an overlay `width_px` wide, aspect kept."""
+    return max(1, round(height * width_px / width)), width_px
 
 
 def thumbnail(image: NDArray, max_width: int = 320) -> NDArray:

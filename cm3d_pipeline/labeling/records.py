@@ -72,3 +72,23 @@ def decode_rle(runs: NDArray, height: int, width: int) -> NDArray:
     values[1::2] = True
     flat = np.repeat(values, runs)
     return flat.reshape((height, width), order="F")
+
+
+def decode_rle_nearest(runs: NDArray, height: int, width: int, out_height: int, out_width: int) -> NDArray:
+    """The (out_height, out_width) boolean mask that nearest-neighbour resizing decode_rle's would give
+    (cv2.INTER_NEAREST: source pixel floor(i * size / out_size)), without decoding the full mask.
+
+    Only the sampled pixels are looked up among the run boundaries, so a 1600x900 mask shrunk for an
+    overlay costs a few thousand binary searches instead of 1.4 million pixels.
+
+    Raises:
+        ValueError: the runs do not sum to height * width.
+    """
+    runs = np.asarray(runs, dtype=np.int64)
+    if runs.sum() != height * width:
+        raise ValueError(f"RLE runs sum to {int(runs.sum())}, expected {height} x {width} = {height * width}")
+    rows = (np.arange(out_height) * height) // out_height
+    cols = (np.arange(out_width) * width) // out_width
+    linear = cols[None, :] * height + rows[:, None]  # column-major index of each sampled pixel
+    run_index = np.searchsorted(np.cumsum(runs), linear, side="right")
+    return (run_index % 2) == 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cm3d_pipeline.labeling.detectors import CameraView, Detections, detections_table
 from cm3d_pipeline.labeling.records import MASK_SCHEMA, decode_rle, encode_rle
@@ -31,6 +32,23 @@ def test_rle_round_trip() -> None:
         runs = encode_rle(mask)
         assert runs.sum() == mask.size
         np.testing.assert_array_equal(decode_rle(runs, *mask.shape), mask)
+
+
+def test_rle_sampled_decode_equals_nearest_resize_of_the_full_decode() -> None:
+    import cv2
+
+    from cm3d_pipeline.labeling.records import decode_rle_nearest
+
+    rng = np.random.default_rng(2)
+    for h, w, oh, ow in ((900, 1600, 216, 384), (37, 53, 11, 20), (20, 30, 40, 60), (5, 7, 5, 7)):
+        mask = np.zeros((h, w), bool)
+        y0, x0 = rng.integers(0, h // 2), rng.integers(0, w // 2)
+        mask[y0:y0 + h // 3, x0:x0 + w // 4] = True
+        mask |= rng.random((h, w)) < 0.02
+        full = cv2.resize(decode_rle(encode_rle(mask), h, w).astype(np.uint8), (ow, oh), interpolation=cv2.INTER_NEAREST) > 0
+        np.testing.assert_array_equal(decode_rle_nearest(encode_rle(mask), h, w, oh, ow), full)
+    with pytest.raises(ValueError, match="expected 5 x 7"):
+        decode_rle_nearest(np.array([3, 4]), 5, 7, 2, 2)
 
 
 def test_rle_matches_the_definition_with_empty_columns_on_either_side() -> None:

@@ -58,6 +58,17 @@ def test_annotations_alone_equal_those_of_the_full_keyframe_read(tiny: Path) -> 
             log.annotations(3)
 
 
+def test_one_camera_image_alone_equals_that_of_the_full_keyframe_read(tiny: Path) -> None:
+    with SceneLog(tiny) as log:
+        for k in range(log.num_keyframes):
+            for cam in ("CAM_FRONT", "CAM_BACK"):
+                assert log.camera_image(k, cam) == log.keyframe(k).images[cam]
+        with pytest.raises(SensorLogError, match="keyframe 0 has no image from CAM_LEFT"):
+            log.camera_image(0, "CAM_LEFT")
+        with pytest.raises(SensorLogError, match="keyframe 3 does not exist"):
+            log.camera_image(3, "CAM_FRONT")
+
+
 def test_keyframe_out_of_range_names_the_file(tiny: Path) -> None:
     with SceneLog(tiny) as log, pytest.raises(SensorLogError, match="keyframe 3 does not exist"):
         log.keyframe(3)
