@@ -63,12 +63,19 @@ def read_parquet(path: StoragePath) -> pa.Table:
     """
     if not is_remote(path):
         with pa.OSFile(str(path), "rb") as f:
-            return pq.read_table(f)
+            return _read_whole(f)
     with open_for_reading(path) as f:
         data = f.read()
     sink = pa.BufferOutputStream()
     sink.write(data)
-    return pq.read_table(pa.BufferReader(sink.getvalue()))
+    return _read_whole(pa.BufferReader(sink.getvalue()))
+
+
+def _read_whole(source: pa.NativeFile) -> pa.Table:
+    """Every row group of one small Parquet file, on this thread: a label file is a few kB, where
+    `pq.read_table`'s dataset discovery and thread hand-offs cost more than the read (0.5 ms
+    against 1.2-1.9 per frame file; the same table and schema metadata)."""
+    return pq.ParquetFile(source, pre_buffer=False).read(use_threads=False)
 
 
 def _short(text: str) -> str:
