@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from cm3d_pipeline.sensors.writer import CHUNK_SIZE_BYTES  # as the sensor-log writer: zstd, its chunks, all indexes
+from cm3d_pipeline.sensors.writer import CHUNK_SIZE_BYTES  # as the sensor-log writer: its chunks, all indexes
 from cm3d_pipeline.storage import as_path, open_for_reading
 
 
@@ -22,6 +22,7 @@ def copy_with_channel(
     schema_name: str,
     schema_data: bytes,
     messages: Sequence[tuple[int, bytes]],
+    compression: CompressionType = CompressionType.LZ4,
 ) -> int:
     """Write `src` to `dst` with a new protobuf channel `topic` whose messages are merged in time order.
 
@@ -37,6 +38,10 @@ def copy_with_channel(
         schema_data: Serialized FileDescriptorSet of that type.
         messages: (log_time ns, serialized message) of the new channel, any order; a message is
             written after the copied messages of the same log time.
+        compression: of the written chunks. LZ4 by default: a log is mostly JPEG images, which
+            zstd barely shrinks, and recompressing is most of a copy's time (a 40-keyframe
+            nuScenes-size log: 0.62 s and 121 MB with LZ4, 1.45 s and 96 MB with zstd, 0.46 s and
+            128 MB uncompressed).
 
     Returns:
         The number of messages copied from `src`.
@@ -46,7 +51,7 @@ def copy_with_channel(
         reader = make_reader(f_in)
         header = reader.get_header()
         summary = reader.get_summary()
-        writer = Writer(f_out, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
+        writer = Writer(f_out, chunk_size=CHUNK_SIZE_BYTES, compression=compression)
         writer.start(profile=header.profile, library=f"{LIBRARY_IDENTIFIER} (cm3d export)")
         schema_ids: dict[int, int] = {0: 0}
         for schema in summary.schemas.values():
