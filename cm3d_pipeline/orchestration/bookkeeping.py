@@ -20,21 +20,33 @@ new connection for every query (SQLAlchemy NullPool, so that many processes hold
 cm3d's local runs write thousands of events from one process, so they keep a small pool open
 instead, as Dagster's webserver does (`DagsterInstance.optimize_for_webserver`). Run workers and
 step processes the daemon starts build their own instance and keep NullPool: put PgBouncer in
-front of Postgres for those (docs/deploy.md).
+front of Postgres for those (docs/deploy.md). Dagster's SQLite event log does the same with one
+more cost: a new SQLAlchemy engine, connection and close for every query, on the index database
+and on each run's own database (3,400 per 40-keyframe scene, ~30 % of a SQLite run's wall time
+here); `pooled_connections` keeps one engine per database file for that instance instead
+(`_SqliteEngines`).
 """
 
 from __future__ import annotations
 
 import os
+import threading
 import weakref
+from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import dagster as dg
+from sqlalchemy import create_engine
+from sqlalchemy.engine import Connection, Engine
 
 PLANNED_SUBSET_ENV = "DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS"
 EVENT_BATCH_ENV = "DAGSTER_EVENT_BATCH_SIZE"
 SWITCHES = {PLANNED_SUBSET_ENV: "1", EVENT_BATCH_ENV: "100"}
 POOL_RECYCLE_S = 3600  # reconnect after an hour (a server or proxy may drop idle connections)
 POOL_OVERFLOW = 4  # connections beyond the pooled one while several are in use at once
+SQLITE_RUN_ENGINES = 8  # run databases kept open besides the index (a scene's runs are consecutive)
 _pooled: "weakref.WeakSet[dg.DagsterInstance]" = weakref.WeakSet()
 
 
@@ -47,8 +59,81 @@ def cheap_bookkeeping() -> dict[str, str]:
 
 def pooled_connections(instance: dg.DagsterInstance) -> None:
     """Keep `instance`'s database connections open across this process's runs (once per instance;
-    Postgres: a pool of one plus POOL_OVERFLOW, no statement timeout; SQLite: nothing changes)."""
+    Postgres: a pool of one plus POOL_OVERFLOW, no statement timeout; SQLite: one engine per
+    database file, `_SqliteEngines`)."""
     if instance in _pooled:
         return
     instance.optimize_for_webserver(statement_timeout=0, pool_recycle=POOL_RECYCLE_S, max_overflow=POOL_OVERFLOW)
+    storage = instance.event_log_storage
+    if _is_sqlite_event_log(storage):
+        _SqliteEngines(storage).install()
     _pooled.add(instance)
+
+
+def _is_sqlite_event_log(storage: Any) -> bool:
+    from dagster._core.storage.event_log.sqlite.sqlite_event_log import SqliteEventLogStorage
+
+    return type(storage) is SqliteEventLogStorage  # not a subclass: its _connect may differ
+
+
+class _SqliteEngines:
+    """One SQLAlchemy engine per database file of a SqliteEventLogStorage, kept across queries.
+
+    Replaces that storage object's `_connect(shard)` (Dagster 1.13: a new NullPool engine per
+    call, initialised on first use of the shard, disposed after) with the same contract on a
+    cached engine: the storage's lock held, the shard initialised once (again after `wipe` or
+    `upgrade` reset that record, or when its file was deleted), one transaction per call. The
+    index engine stays; the SQLITE_RUN_ENGINES most recent run databases stay open. The
+    storage's `dispose` disposes them.
+    """
+
+    def __init__(self, storage: Any) -> None:
+        self.storage = storage
+        self.engines: "OrderedDict[str, Engine]" = OrderedDict()
+        self.lock = threading.Lock()
+
+    def install(self) -> None:
+        original_dispose = self.storage.dispose
+
+        def dispose() -> None:
+            self.dispose()
+            original_dispose()
+
+        self.storage._connect = self.connect
+        self.storage.dispose = dispose
+
+    def engine(self, shard: str) -> Engine:
+        from dagster._core.storage.event_log.sqlite.sqlite_event_log import INDEX_SHARD_NAME
+        from dagster._core.storage.sqlite import SQLITE_BUSY_TIMEOUT_SECONDS
+
+        storage = self.storage
+        engine = self.engines.get(shard)
+        if engine is not None and (shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard))):
+            self.engines.pop(shard).dispose()
+            engine = None
+        if engine is None:
+            engine = create_engine(storage.conn_string_for_shard(shard), pool_size=1, max_overflow=POOL_OVERFLOW,
+                                   connect_args={"timeout": SQLITE_BUSY_TIMEOUT_SECONDS})
+            if shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard)):
+                storage._initdb(engine)
+                storage._initialized_dbs.add(shard)
+            self.engines[shard] = engine
+        self.engines.move_to_end(shard)
+        runs = [k for k in self.engines if k != INDEX_SHARD_NAME]
+        for old in runs[:-SQLITE_RUN_ENGINES]:
+            self.engines.pop(old).dispose()
+        return engine
+
+    @contextmanager
+    def connect(self, shard: str) -> Iterator[Connection]:
+        with self.storage._db_lock:
+            with self.lock:
+                engine = self.engine(shard)
+            with engine.connect() as conn:
+                with conn.begin():
+                    yield conn
+
+    def dispose(self) -> None:
+        with self.lock:
+            while self.engines:
+                self.engines.popitem()[1].dispose()

@@ -325,3 +325,38 @@ def test_frame_metadata_lands_per_partition_and_names_a_key_the_run_does_not_tar
     meta = {e.partition: e.event_specific_data.materialization.metadata["frame_of"].value
             for e in result.get_asset_materialization_events()}
     assert meta == {"000|scene-x": "000", "001|scene-x": "001"}
+
+
+def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Path, tmp_path: Path, monkeypatch) -> None:
+    """cm3d's local runs keep one engine per SQLite database (bookkeeping._SqliteEngines): the same
+    events and materializations as Dagster's engine-per-query storage, a bounded number of open
+    engines, and a wiped instance starts again from empty databases."""
+    from cm3d_pipeline.orchestration import bookkeeping
+
+    created: list[str] = []
+    real = bookkeeping.create_engine
+    monkeypatch.setattr(bookkeeping, "create_engine", lambda url, **kw: created.append(str(url)) or real(url, **kw))
+    monkeypatch.setattr(bookkeeping, "SQLITE_RUN_ENGINES", 2)
+    counts = {}
+    for pooled in (False, True):
+        home = tmp_path / f"home-{pooled}"
+        home.mkdir()
+        with dg.instance_for_test(temp_dir=str(home)) as inst:
+            if pooled:
+                bookkeeping.pooled_connections(inst)
+            else:
+                bookkeeping._pooled.add(inst)  # as if already pooled: Dagster's own storage stays
+            results = run_scenes(inst, logs, tmp_path / f"labels-{pooled}", log_level="CRITICAL")
+            events = inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10_000)
+            counts[pooled] = (len(results), sorted((e.asset_key.to_user_string(), e.partition_key) for e in events))
+            if pooled:
+                engines = inst.event_log_storage._connect.__self__.engines
+                assert len(engines) <= 1 + 2 and "index" in engines
+                inst.wipe()
+                assert inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10) == []
+                run_scenes(inst, logs, tmp_path / "labels-again", scenes=["tiny-b"], log_level="CRITICAL")
+                again = inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10_000)
+                assert {e.partition_key for e in again if e.asset_key.to_user_string() == "lidar_sweeps"} == {"000|tiny-b", "001|tiny-b"}
+    assert counts[True] == counts[False] and len(counts[True][1]) > 20
+    # one engine per database file and wipe, not one per query: a handful, against thousands of queries
+    assert 0 < len(created) < 40
