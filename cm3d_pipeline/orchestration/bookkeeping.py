@@ -84,13 +84,16 @@ class _SqliteEngines:
     cached engine: the storage's lock held, the shard initialised once (again after `wipe` or
     `upgrade` reset that record, or when its file was deleted), one transaction per call. The
     index engine stays; the SQLITE_RUN_ENGINES most recent run databases stay open. The
-    storage's `dispose` disposes them.
+    storage's `dispose` disposes them. Its `has_table` (asked before every dynamic-partition
+    query, with an engine of its own each time) answers from the index engine, remembering the
+    tables it found until the index database is initialised again.
     """
 
     def __init__(self, storage: Any) -> None:
         self.storage = storage
         self.engines: "OrderedDict[str, Engine]" = OrderedDict()
-        self.lock = threading.Lock()
+        self.tables: set[str] = set()
+        self.lock = threading.RLock()  # initialising a database may ask has_table
 
     def install(self) -> None:
         original_dispose = self.storage.dispose
@@ -100,7 +103,21 @@ class _SqliteEngines:
             original_dispose()
 
         self.storage._connect = self.connect
+        self.storage.has_table = self.has_table
         self.storage.dispose = dispose
+
+    def has_table(self, table_name: str) -> bool:
+        from dagster._core.storage.event_log.sqlite.sqlite_event_log import INDEX_SHARD_NAME
+
+        with self.lock:
+            if table_name in self.tables:
+                return True
+            engine = self.engine(INDEX_SHARD_NAME)
+            with engine.connect() as conn:
+                found = bool(engine.dialect.has_table(conn, table_name))
+            if found:
+                self.tables.add(table_name)
+            return found
 
     def engine(self, shard: str) -> Engine:
         from dagster._core.storage.event_log.sqlite.sqlite_event_log import INDEX_SHARD_NAME
@@ -111,6 +128,8 @@ class _SqliteEngines:
         if engine is not None and (shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard))):
             self.engines.pop(shard).dispose()
             engine = None
+        if engine is None and shard == INDEX_SHARD_NAME:
+            self.tables.clear()
         if engine is None:
             engine = create_engine(storage.conn_string_for_shard(shard), pool_size=1, max_overflow=POOL_OVERFLOW,
                                    connect_args={"timeout": SQLITE_BUSY_TIMEOUT_SECONDS})
