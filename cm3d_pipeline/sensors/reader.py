@@ -229,8 +229,10 @@ class SceneLog:
         """Lane and lane-connector centrelines, global frame (empty when the log has no map)."""
         return list(self._lanes)
 
-    def keyframe(self, index: int) -> Keyframe:
-        """Read keyframe `index` (0-based): its sweep, images, poses and annotations.
+    def keyframe(self, index: int, *, annotations: bool = True) -> Keyframe:
+        """Read keyframe `index` (0-based): its sweep, images, poses and annotations (`annotations`
+        False leaves them None: parsing them is a third of a keyframe read, and only ground-truth
+        readers need them).
 
         Raises:
             SensorLogError: index out of range, or the keyframe's sweep, pose, image or calibration
@@ -239,7 +241,7 @@ class SceneLog:
         ref = self._keyframe_ref(index)
         times = {ref.lidar_timestamp_ns} | {t for t in ref.camera_timestamps_ns.values() if t is not None}
         cams = [c for c, t in ref.camera_timestamps_ns.items() if t is not None]
-        wanted = [topics.LIDAR, topics.TF, topics.ANNOTATIONS]
+        wanted = [topics.LIDAR, topics.TF] + ([topics.ANNOTATIONS] if annotations else [])
         for cam in cams:
             wanted += [topics.image_topic(cam), topics.camera_info_topic(cam), topics.instances_topic(cam)]
         poses: dict[int, NDArray] = {}
@@ -270,7 +272,7 @@ class SceneLog:
             inst = found.get((topics.instances_topic(cam), t))
             if inst is not None:
                 frame.instances[cam] = bytes(inst.data)
-        if self.info.has_annotations:
+        if annotations and self.info.has_annotations:
             msg = found.get((topics.ANNOTATIONS, ref.lidar_timestamp_ns))
             frame.annotations = self._parse_annotations(msg, index, ref.lidar_timestamp_ns)
         return frame

@@ -127,7 +127,8 @@ class Keyframe:
         cameras: calibration of every camera of the scene.
         images: compressed images of the cameras that have one at this keyframe.
         T_global_from_ego_at_camera: ego pose at each image's timestamp.
-        annotations: ground-truth boxes (BOX_SCHEMA, global frame) or None when the log has none.
+        annotations: ground-truth boxes (BOX_SCHEMA, global frame), or None when the log has none or
+            the reader was asked to leave them out (`SceneLog.keyframe(annotations=False)`).
         instances: per camera, 16-bit PNG bytes of instance ids (synthetic logs), else empty.
     """
 

@@ -54,6 +54,8 @@ def test_annotations_alone_equal_those_of_the_full_keyframe_read(tiny: Path) -> 
         for k in range(log.num_keyframes):
             alone, full = log.annotations(k), log.keyframe(k).annotations
             assert alone.num_rows == 1 and alone.equals(full)
+            without = log.keyframe(k, annotations=False)
+            assert without.annotations is None and without.images == log.keyframe(k).images
         with pytest.raises(SensorLogError, match="keyframe 3 does not exist"):
             log.annotations(3)
 

@@ -24,14 +24,15 @@ def camera_views(log: SceneLog, index: int, cameras: Sequence[str] | None = None
         cameras: restrict to these cameras; None = all cameras with an image at the keyframe.
         decode: decode the images; False leaves `CameraView.image` None and checks only the
             size in each image's header (for backends whose `needs_pixels` is False).
-        instances: decode the synthetic logs' instance images (`CameraView.instance_ids`), which
-            only the oracle reads.
+        instances: decode the synthetic logs' instance images (`CameraView.instance_ids`) and
+            read the ground-truth annotations (`CameraView.annotations`, else None), which only
+            the oracle reads.
 
     Raises:
         CameraCalibrationError: a camera has an image but no calibration.
         SensorLogError: an image cannot be decoded or does not match its calibration.
     """
-    return keyframe_views(log, log.keyframe(index), cameras, decode=decode, instances=instances)
+    return keyframe_views(log, log.keyframe(index, annotations=instances), cameras, decode=decode, instances=instances)
 
 
 def keyframe_views(log: SceneLog, frame: Keyframe, cameras: Sequence[str] | None = None, *,
