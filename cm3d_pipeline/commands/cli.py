@@ -41,7 +41,7 @@ def _commands() -> dict[str, Command]:
         "export": module(export_command, "write pseudo-labels as nuScenes results JSON or Foxglove-viewable MCAP"),
         "ablation": module(ablation, "regenerate the refinement ablation table (labeling DAG per configuration)"),
         "train": (training_command.add_train_arguments, training_command.run_train,
-                  "train a CenterPoint detector on a box asset of the label store (pseudo-labels or ground truth)"),
+                  "train a detector (CenterPoint; BEVFusion, BEVFusion-C with --model) on a box asset of the label store"),
         "predict": (training_command.add_predict_arguments, training_command.run_predict,
                     "run a trained detector over the logs' keyframes and write nuScenes results JSON"),
         "study": module(study, "regenerate a study through Dagster: label-efficiency (scratch vs pseudo-label pre-training)"),

@@ -1,10 +1,11 @@
 """`cm3d train` and `cm3d predict`: the detector from the command line (docs/training.md).
 
 `cm3d train` learns a per-frame box asset of the label store (pseudo-labels or ground truth) on
-the logs' LiDAR and writes RUN_DIR/checkpoint.pt and RUN_DIR/train.json; `--nproc N` runs it
-under torchrun with N processes (training.distributed.train_under_torchrun). `cm3d predict`
-runs a checkpoint over every keyframe of the chosen scenes and writes nuScenes results JSON
-with the sample tokens `cm3d export` uses.
+the logs' LiDAR (and, with `--model bevfusion` or `bevfusion-c`, their camera images) and writes
+RUN_DIR/checkpoint.pt and RUN_DIR/train.json; `--nproc N` runs it under torchrun with N
+processes (training.distributed.train_under_torchrun; CenterPoint only). `cm3d predict` runs a
+checkpoint of any model kind (the checkpoint says which) over every keyframe of the chosen
+scenes and writes nuScenes results JSON with the sample tokens `cm3d export` uses.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ def _scenes(text: str | None) -> list[str] | None:
 # -- cm3d train ---------------------------------------------------------------------------------
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the `cm3d train` options."""
+    from cm3d_pipeline.training.camera_config import MODEL_KINDS, camera_preset_names
     from cm3d_pipeline.training.config import preset_names
 
     parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder or URL (s3://bucket/logs) of <scene>.mcap sensor logs")
@@ -41,6 +43,11 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help='train on exactly these keyframes: {"scene": [keyframe indices, ...]} (a train.json\'s "frames")')
     parser.add_argument("--preset", default="nuscenes", choices=preset_names(),
                         help="model and schedule preset (default nuscenes; tiny learns the synthetic world on a CPU)")
+    parser.add_argument("--model", default="centerpoint", choices=MODEL_KINDS,
+                        help="centerpoint (LiDAR, default), bevfusion (camera + LiDAR) or bevfusion-c (camera only)")
+    parser.add_argument("--camera-preset", choices=camera_preset_names(),
+                        help="camera branch preset of bevfusion / bevfusion-c (default: tiny with --preset tiny, else "
+                             "nuscenes); --set camera.FIELD=JSON overrides one of its fields")
     parser.add_argument("--config", metavar="CONFIG.json",
                         help="start from this full training config (a TrainingConfig dict, or a train.json) instead of --preset")
     parser.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
@@ -51,12 +58,16 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", choices=("log", "lidar_sweeps"),
                         help="read points from the logs (the preset's sweeps, default) or the stored lidar_sweeps asset")
     parser.add_argument("--copy-paste", choices=("auto", "on", "off"), default="auto",
-                        help="copy-paste augmentation; auto (default) is on when every target box is ground truth")
+                        help="copy-paste augmentation; auto (default) is on when every target box is ground truth "
+                             "and the model is centerpoint (camera models cannot take pasted LiDAR objects)")
     add_set_argument(parser, "augment.rotate_rad=0")
     parser.add_argument("--init", metavar="CKPT", help="initialise from this checkpoint (e.g. a pre-trained detector)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     parser.add_argument("--nproc", type=int, default=1, help="processes (GPUs) to train with, via torchrun (default 1)")
     parser.add_argument("--restart", action="store_true", help="start over even if RUN_DIR holds a checkpoint")
+
+
+_CAMERA_PREFIX = "camera."
 
 
 def training_config(args: argparse.Namespace) -> Any:
@@ -68,10 +79,38 @@ def training_config(args: argparse.Namespace) -> Any:
         "optim.epochs": args.epochs, "optim.batch_size": args.batch_size, "optim.lr_max": args.lr,
         "optim.seed": args.seed, "optim.num_workers": args.workers, "data.points_source": args.points,
     }
-    overrides.update(parse_overrides(args.overrides))
+    overrides.update({k: v for k, v in parse_overrides(args.overrides).items() if not k.startswith(_CAMERA_PREFIX)})
     if args.copy_paste != "auto":
         overrides["augment.copy_paste"] = args.copy_paste == "on"
     return config.with_overrides(**{k: v for k, v in overrides.items() if v is not None})  # None: the option was not given
+
+
+def camera_config(args: argparse.Namespace, config: Any) -> Any:
+    """The CameraConfig of a camera model (`--camera-preset`, default tiny for the tiny preset, else
+    nuscenes, plus `--set camera.FIELD=JSON`); None for CenterPoint.
+
+    Raises:
+        TrainingConfigError: an option that does not fit the model (naming it), or a bad camera field.
+    """
+    from cm3d_pipeline.training.camera_config import CAMERA_MODELS, camera_preset_names, load_camera_preset
+    from cm3d_pipeline.training.config import TrainingConfigError
+
+    camera_sets = {k[len(_CAMERA_PREFIX):]: v for k, v in parse_overrides(args.overrides).items() if k.startswith(_CAMERA_PREFIX)}
+    if args.model not in CAMERA_MODELS:
+        if args.camera_preset is not None:
+            raise TrainingConfigError("--camera-preset", args.camera_preset,
+                                      f"only camera models read images (--model {' or '.join(CAMERA_MODELS)}), not {args.model}")
+        if camera_sets:
+            raise TrainingConfigError(f"--set {_CAMERA_PREFIX}{next(iter(camera_sets))}", next(iter(camera_sets.values())),
+                                      f"camera fields are for camera models (--model {' or '.join(CAMERA_MODELS)}), not {args.model}")
+        return None
+    if args.copy_paste == "on":
+        raise TrainingConfigError("--copy-paste", "on", f"a {args.model} model cannot train with copy-paste: pasted LiDAR "
+                                                        "objects have no pixels (use auto or off)")
+    if args.nproc > 1:
+        raise TrainingConfigError("--nproc", args.nproc, f"a {args.model} model trains in one process")
+    name = args.camera_preset or ("tiny" if config.preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes")
+    return load_camera_preset(name).with_overrides(**camera_sets)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -84,13 +123,19 @@ def run_train(args: argparse.Namespace) -> int:
     if rank > 0:
         logging.getLogger().setLevel(logging.WARNING)
     config = training_config(args)
+    camera = camera_config(args, config)  # bad option combinations fail here, before reading any data
     frames = _frames_file(args.frames) if args.frames else None
     data = build_training_set(args.logs, args.labels, args.targets, config, scenes=_scenes(args.scenes), frames=frames)
-    if args.copy_paste == "auto" and config.augment.copy_paste != data.stats.ground_truth_only:
-        config = config.with_overrides(**{"augment.copy_paste": data.stats.ground_truth_only})
-    logger.info("copy-paste augmentation %s (%s)", "on" if config.augment.copy_paste else "off",
-                "every target box is ground truth" if data.stats.ground_truth_only and args.copy_paste == "auto"
-                else f"--copy-paste {args.copy_paste}")
+    auto = data.stats.ground_truth_only and camera is None
+    if args.copy_paste == "auto" and config.augment.copy_paste != auto:
+        config = config.with_overrides(**{"augment.copy_paste": auto})
+    if args.copy_paste == "auto" and camera is not None:
+        why = f"a {args.model} model: pasted LiDAR objects have no pixels"
+    elif args.copy_paste == "auto":
+        why = "every target box is ground truth" if auto else "not every target box is ground truth"
+    else:
+        why = f"--copy-paste {args.copy_paste}"
+    logger.info("copy-paste augmentation %s (%s)", "on" if config.augment.copy_paste else "off", why)
     out = Path(args.out)
     if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
         train_under_torchrun(config, data.frames, log_dir=args.logs, label_root=args.labels, targets=args.targets, run_dir=out,
@@ -99,11 +144,12 @@ def run_train(args: argparse.Namespace) -> int:
         epochs, seconds = summary["epochs"], float(summary["seconds"])
         checkpoint, summary_path = out / CHECKPOINT_NAME, out / SUMMARY_NAME
     else:
-        result = train_detector(config, data, out, init=args.init, device=args.device, restart=args.restart)
+        result = train_detector(config, data, out, init=args.init, device=args.device, restart=args.restart,
+                                model=args.model, camera=camera)
         epochs, seconds, checkpoint, summary_path = result.history, result.seconds, result.checkpoint, result.summary
     if rank == 0:
         last = epochs[-1] if epochs else {}
-        print(f"trained {config.preset} on {len(data.frames)} frames of {args.targets}: {len(epochs)} epochs, "
+        print(f"trained {args.model} ({config.preset}) on {len(data.frames)} frames of {args.targets}: {len(epochs)} epochs, "
               f"final loss {last.get('loss', float('nan')):.4f}, {seconds:.1f} s")
         print(f"checkpoint: {checkpoint}")
         print(f"summary:    {summary_path}")
@@ -144,7 +190,8 @@ def _frames_file(path: str) -> list[Any]:
 # -- cm3d predict -------------------------------------------------------------------------------
 def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the `cm3d predict` options."""
-    parser.add_argument("--checkpoint", required=True, metavar="CKPT", help="a checkpoint written by cm3d train")
+    parser.add_argument("--checkpoint", required=True, metavar="CKPT",
+                        help="a checkpoint written by cm3d train (of any --model: the checkpoint says which)")
     parser.add_argument("--logs", required=True, metavar="LOG_DIR", help="folder or URL (s3://bucket/logs) of <scene>.mcap sensor logs")
     parser.add_argument("--labels", metavar="LABEL_ROOT",
                         help="the label store (needed when the model reads the stored lidar_sweeps)")
@@ -177,9 +224,10 @@ def run_predict(args: argparse.Namespace, *, stream: TextIO | None = None) -> in
     samples = [reader.sample(ref) for ref in frames]
     tables = predict_frames(detector, reader, frames, batch_size=max(1, args.batch_size))
     boxes = pa.concat_tables(tables.values())
-    meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+    meta = {"use_camera": detector.uses_camera, "use_lidar": detector.uses_lidar, "use_radar": False, "use_map": False,
+            "use_external": False}
     write_json_atomic(args.out, boxes_to_results(boxes, samples, meta=meta))
-    out.write(f"{boxes.num_rows} boxes over {len(frames)} keyframes of {len(scenes)} scenes -> {args.out}\n")
+    out.write(f"{detector.kind}: {boxes.num_rows} boxes over {len(frames)} keyframes of {len(scenes)} scenes -> {args.out}\n")
     if args.gt_out:
         gt = _ground_truth(reader, scenes)
         write_json_atomic(args.gt_out, boxes_to_ground_truth(gt, samples))

@@ -4,6 +4,8 @@ Points (N, 5) [x, y, z, intensity, time lag] and boxes (M, 9) [x, y, z, length, 
 yaw, vx, vy] move together, in the keyframe LiDAR frame; headings and velocities follow.
 Each draw comes from the generator passed in, so a frame's augmentation depends only on the
 (seed, epoch, frame) that seeded it, whatever process or worker runs it.
+`augment_frame_with_matrix` also gives the transform as one (4, 4) matrix, for the camera
+models, whose image features are moved by it (`CameraInputs.bev_aug`).
 """
 
 from __future__ import annotations
@@ -61,17 +63,42 @@ def translate_frame(points: NDArray, boxes: NDArray, offset_m: NDArray) -> tuple
 
 def augment_frame(points: NDArray, boxes: NDArray, rng: np.random.Generator, config: AugmentConfig) -> tuple[NDArray, NDArray]:
     """Apply the switched-on global transforms with parameters drawn from `rng`."""
+    points, boxes, _ = augment_frame_with_matrix(points, boxes, rng, config)
+    return points, boxes
+
+
+def augment_frame_with_matrix(points: NDArray, boxes: NDArray, rng: np.random.Generator,
+                              config: AugmentConfig) -> tuple[NDArray, NDArray, NDArray]:
+    """`augment_frame`, also returning the transform as a (4, 4) float64 matrix of the LiDAR frame.
+
+    The points and boxes are exactly what `augment_frame` returns for the same generator state
+    (the same operations in the same order; the matrix is built beside them from the same
+    draws), so a LiDAR-only sample does not change. The matrix M maps an un-augmented point p
+    (homogeneous, keyframe LiDAR frame) to its augmented place M @ p: the camera models get it as
+    `CameraInputs.bev_aug`, so the camera features land where the augmented points and boxes are.
+    M = translate @ scale @ rotate @ flip, identity for a switched-off transform.
+    """
     # draw every parameter whether or not it is used, so switching one off leaves the others' draws unchanged
     flip_x, flip_y = rng.random() < 0.5, rng.random() < 0.5
     angle = rng.uniform(-config.rotate_rad, config.rotate_rad)
     factor = rng.uniform(*config.scale_range)
     offset = rng.normal(0.0, 1.0, 3) * config.translate_std_m
-    points, boxes = flip_frame(points, boxes, across_x=config.flip_x and flip_x, across_y=config.flip_y and flip_y)
+    across_x, across_y = bool(config.flip_x and flip_x), bool(config.flip_y and flip_y)
+    matrix = np.diag([-1.0 if across_y else 1.0, -1.0 if across_x else 1.0, 1.0, 1.0])
+    points, boxes = flip_frame(points, boxes, across_x=across_x, across_y=across_y)
     if config.rotate_rad > 0:
         points, boxes = rotate_frame(points, boxes, angle)
+        c, s = np.cos(angle), np.sin(angle)
+        rotation = np.eye(4)
+        rotation[:2, :2] = [[c, -s], [s, c]]
+        matrix = rotation @ matrix
     if config.scale_range != (1.0, 1.0):
         points, boxes = scale_frame(points, boxes, factor)
+        matrix = np.diag([factor, factor, factor, 1.0]) @ matrix
     if config.translate_std_m > 0:
         points, boxes = translate_frame(points, boxes, offset)
+        shift = np.eye(4)
+        shift[:3, 3] = offset
+        matrix = shift @ matrix
     boxes[:, 6] = np.arctan2(np.sin(boxes[:, 6]), np.cos(boxes[:, 6]))
-    return points, boxes
+    return points, boxes, matrix

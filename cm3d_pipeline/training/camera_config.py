@@ -17,10 +17,16 @@ import json
 import math
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any
+from typing import Any, Literal
 
 from cm3d_pipeline import config_codec
 from cm3d_pipeline.training.config import GridConfig, TrainingConfigError
+
+# The detector kinds (trainer, predictor, `cm3d train --model`); defined here, beside the camera
+# config the camera kinds need, so that the command line can list them without importing torch.
+ModelKind = Literal["centerpoint", "bevfusion", "bevfusion-c"]
+MODEL_KINDS: tuple[str, ...] = ("centerpoint", "bevfusion", "bevfusion-c")
+CAMERA_MODELS: tuple[str, ...] = ("bevfusion", "bevfusion-c")
 
 _require = TrainingConfigError.require
 _PRESET_FOLDER = "camera_presets"
@@ -50,6 +56,12 @@ class CameraConfig:
         bev_channels: channels of the camera branch's BEV map (on the LiDAR canvas grid).
         fuser_channels: output of BEVFusion's 3x3 conv fuser over the concatenated LiDAR and
             camera canvases (unused by the camera-only model).
+        augment_resize_range: training-time image augmentation: each camera's image, already
+            scaled to fit `image_size`'s width, is resized again by a factor drawn uniformly in
+            this range before the crop ((1, 1) = off; BEVFusion's resize_lim [0.38, 0.55] around
+            its test-time 0.48 is (0.79, 1.15) in these terms).
+        augment_flip: training-time horizontal image flip with probability 0.5 per camera
+            (folded into K, so the geometry stays exact).
     """
 
     preset: str = "nuscenes"
@@ -63,6 +75,8 @@ class CameraConfig:
     bev_downsample: int = 1
     bev_channels: int = 80
     fuser_channels: int = 256
+    augment_resize_range: tuple[float, float] = (0.79, 1.15)
+    augment_flip: bool = True
 
     def __post_init__(self) -> None:
         h_w = self.image_size
@@ -80,6 +94,9 @@ class CameraConfig:
         d = self.depth_bins_m
         _require(len(d) == 3 and 0 < d[0] < d[1] and d[2] > 0, "camera.depth_bins_m", d,
                  "must be (d_min, d_max, d_step) with 0 < d_min < d_max and d_step > 0")
+        lo_hi = self.augment_resize_range
+        _require(len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1], "camera.augment_resize_range", lo_hi,
+                 "must be (low, high) factors with 0 < low <= high")
         for name in ("neck_channels", "context_channels", "bev_channels", "fuser_channels", "bev_downsample"):
             _require(getattr(self, name) >= 1, f"camera.{name}", getattr(self, name), "must be >= 1")
 

@@ -11,22 +11,27 @@ Camera branch: `ResNetBackbone` -> `ImageFPN` over the stages at `neck_stride` o
 `LSSViewTransform` pooled on `camera_config.pool_grid(config.grid)` and brought to the canvas
 grid. Builders seed under `torch.random.fork_rng` as `build_centerpoint` does. Every BatchNorm
 uses `config.model.batchnorm_momentum`.
+
+The trainer and the predictor pick a model by its kind (`camera_config.ModelKind`: "centerpoint",
+"bevfusion", "bevfusion-c") through one explicit table, `build_model`, and call it with the
+inputs that kind takes through `forward_model`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Callable, TypeVar
+from typing import Callable, TypeVar, Union
 
 import torch
 from torch import Tensor, nn
 
 from cm3d_pipeline.training.backbone import SecondBackbone, SecondFPN
-from cm3d_pipeline.training.camera_config import CameraConfig
-from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.camera_config import CAMERA_MODELS, MODEL_KINDS, CameraConfig
+from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.head import CenterHead, DetectorOutput
 from cm3d_pipeline.training.image_backbone import ImageFPN, ResNetBackbone
+from cm3d_pipeline.training.model import CenterPoint, build_centerpoint
 from cm3d_pipeline.training.pillars import PillarFeatureNet, Pillarizer, scatter_to_bev
 from cm3d_pipeline.training.view_transform import LSSViewTransform
 
@@ -250,3 +255,58 @@ def _build_bevfusion(config: TrainingConfig, camera_config: CameraConfig) -> BEV
 def _build_bevfusion_c(config: TrainingConfig, camera_config: CameraConfig) -> BEVFusionC:
     camera = build_camera_branch(config, camera_config)
     return BEVFusionC(camera, *_decoder(config, camera.view_transform.out_channels), config, camera_config)
+
+
+# -- models by kind ---------------------------------------------------------------------------
+Detector3D = Union[CenterPoint, BEVFusion, BEVFusionC]
+
+
+def check_model_kind(kind: str, camera_config: CameraConfig | None) -> None:
+    """Raise TrainingConfigError unless `kind` is known and has a camera config exactly when it uses cameras."""
+    if kind not in MODEL_KINDS:
+        raise TrainingConfigError("model", kind, f"unknown model kind; available: {', '.join(MODEL_KINDS)}")
+    if kind in CAMERA_MODELS and camera_config is None:
+        raise TrainingConfigError("model", kind, "a camera model needs a camera config (a camera preset)")
+    if kind not in CAMERA_MODELS and camera_config is not None:
+        raise TrainingConfigError("model", kind, "takes no camera config (it reads only LiDAR)")
+
+
+def build_model(kind: str, config: TrainingConfig, camera_config: CameraConfig | None = None, *,
+                seed: int | None = None) -> Detector3D:
+    """The default model of a kind: CenterPoint, BEVFusion or BEVFusion-C (`seed` as in `build_centerpoint`).
+
+    Raises:
+        TrainingConfigError: an unknown kind, a camera model without a camera config or
+            CenterPoint with one.
+    """
+    check_model_kind(kind, camera_config)
+    if kind == "bevfusion" and camera_config is not None:
+        return build_bevfusion(config, camera_config, seed=seed)
+    if kind == "bevfusion-c" and camera_config is not None:
+        return build_bevfusion_c(config, camera_config, seed=seed)
+    return build_centerpoint(config, seed=seed)
+
+
+def model_kind_of(model: nn.Module) -> str:
+    """The kind of a built model ("centerpoint", "bevfusion", "bevfusion-c")."""
+    if isinstance(model, BEVFusion):
+        return "bevfusion"
+    if isinstance(model, BEVFusionC):
+        return "bevfusion-c"
+    return "centerpoint"
+
+
+def forward_model(model: nn.Module, kind: str, points: Tensor, batch_index: Tensor, batch_size: int,
+                  camera: CameraInputs | None) -> DetectorOutput:
+    """Call `model` (of `kind`, possibly wrapped in DistributedDataParallel) with the inputs its kind takes.
+
+    Raises:
+        TrainingDataError: a camera model without camera inputs.
+    """
+    if kind == "centerpoint":
+        return model(points, batch_index, batch_size)
+    if camera is None:
+        raise TrainingDataError(f"a {kind} model needs camera inputs; the batch has none")
+    if kind == "bevfusion-c":
+        return model(camera)
+    return model(points, batch_index, batch_size, camera)

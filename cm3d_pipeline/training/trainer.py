@@ -7,6 +7,13 @@ and N processes under torchrun follow the loss curve of one process with the sam
 
 `train_detector` writes `<out>/checkpoint.pt` (after every epoch) and `<out>/train.json`
 (config, frames, targets, loss terms per epoch, seconds), both atomically.
+
+The model is a kind (`camera_config.ModelKind`): CenterPoint (LiDAR), BEVFusion (camera + LiDAR) or
+BEVFusion-C (camera only); the camera models take a `CameraConfig` and read each frame's
+images through `camera_data.CameraData`. The kind and the camera config are part of the run's
+identity (checkpoint `model_kind` / `camera_config`, train.json `model` / `camera_config`).
+Camera models train without copy-paste (pasted LiDAR objects have no pixels: the combination
+is refused) and in one process.
 """
 
 from __future__ import annotations
@@ -22,17 +29,21 @@ import torch
 from torch import nn
 
 from cm3d_pipeline.atomic import atomic_write_json, remove_stale_partials
+from cm3d_pipeline.training.camera_config import CAMERA_MODELS, CameraConfig
+from cm3d_pipeline.training.camera_data import CameraData
 from cm3d_pipeline.training.checkpoint import (
-    InitReport, checkpoint_config, file_sha256, initialise_from, read_checkpoint, save_checkpoint,
+    InitReport, checkpoint_camera_config, checkpoint_config, checkpoint_model_kind, file_sha256, initialise_from,
+    read_checkpoint, save_checkpoint,
 )
-from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 from cm3d_pipeline.training.copy_paste import ObjectDatabase
 from cm3d_pipeline.training.dataset import EpochBatchSampler, TrainingDataset, collate
 from cm3d_pipeline.training.distributed import ProcessInfo, process_info, sum_over_processes, sync_batchnorm
 from cm3d_pipeline.training.errors import CheckpointError, TrainingDataError
 from cm3d_pipeline.training.frames import FrameRef
+from cm3d_pipeline.training.fusion import build_model, check_model_kind, forward_model
 from cm3d_pipeline.training.losses import LOSS_TERMS, centerpoint_loss
-from cm3d_pipeline.training.model import CenterPoint, build_centerpoint, count_parameters
+from cm3d_pipeline.training.model import count_parameters
 from cm3d_pipeline.training.training_set import TrainingSet
 
 logger = logging.getLogger(__name__)
@@ -54,8 +65,9 @@ class TrainResult:
 
 
 def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Path, *, init: str | Path | None = None,
-                   device: str = "cpu", restart: bool = False, replace_other_run: bool = False) -> TrainResult:
-    """Train a CenterPoint on `data`, resuming from `<out_dir>/checkpoint.pt` when it holds this run.
+                   device: str = "cpu", restart: bool = False, replace_other_run: bool = False,
+                   model: str = "centerpoint", camera: CameraConfig | None = None) -> TrainResult:
+    """Train a detector on `data`, resuming from `<out_dir>/checkpoint.pt` when it holds this run.
 
     Args:
         config: the full training config (preset plus overrides).
@@ -66,43 +78,55 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
         device: "cpu" or "cuda" ("cuda" under torchrun takes the process's local GPU).
         restart: start over even if out_dir holds a checkpoint of this or another run.
         replace_other_run: start over when out_dir holds another run (other config, frames,
-            targets or init), but resume this run's checkpoint (what a re-materialized asset wants).
+            targets, init, model kind or camera config), but resume this run's checkpoint (what
+            a re-materialized asset wants).
+        model: "centerpoint", "bevfusion" or "bevfusion-c".
+        camera: the camera preset of a camera model (required for those; None for CenterPoint).
 
     Raises:
-        TrainingDataError: no frames; CheckpointError: a checkpoint that does not fit.
+        TrainingDataError: no frames, or a camera model asked to run in several processes;
+        TrainingConfigError: an unknown model kind, a missing or superfluous camera config, or
+            copy-paste with a camera model; CheckpointError: a checkpoint that does not fit.
     """
     if not data.frames:
         raise TrainingDataError("no training frames (the chosen scenes have no keyframes with targets)")
+    check_camera_training(config, model, camera)
     proc = process_info(device)
+    if proc.distributed and model in CAMERA_MODELS:
+        raise TrainingDataError(f"a {model} model trains in one process (its camera branch skips frames without cameras, "
+                                "which multi-process BatchNorm cannot follow); run without --nproc")
+    cameras = CameraData(data.reader, camera, cache=config.data.cache_frames) if camera is not None else None
+    if cameras is not None:
+        cameras.require_cameras([ref.scene for ref in data.frames], model)
     out = Path(out_dir)
     ckpt_path = out / CHECKPOINT_NAME
     if proc.is_main and out.is_dir():
         remove_stale_partials(ckpt_path)  # left by a killed run's interrupted write
     frames_json = _frames_json(data.frames)
     digest = data.digest()
-    resume = None if restart else existing_run(out, config, data, init, replace=replace_other_run)
+    resume = None if restart else existing_run(out, config, data, init, replace=replace_other_run, model=model, camera=camera)
     batch = _effective_batch(config.optim.batch_size, len(data.frames), proc.world_size)
 
-    model = build_centerpoint(config, seed=config.optim.seed)
+    detector = build_model(model, config, camera, seed=config.optim.seed)
     init_report: InitReport | None = None
     if resume is None and init is not None:
-        init_report = initialise_from(model, init, config)
-    model.to(proc.device)
+        init_report = initialise_from(detector, init, config)
+    detector.to(proc.device)
     if proc.distributed and config.optim.sync_batchnorm:
-        sync_batchnorm(model, proc.device)
-    net: nn.Module = model
+        sync_batchnorm(detector, proc.device)
+    net: nn.Module = detector
     if proc.distributed:
         ids = [proc.device.index] if proc.device.type == "cuda" else None
-        net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
+        net = nn.parallel.DistributedDataParallel(detector, device_ids=ids)
 
     steps_per_epoch = len(data.frames) // batch
     epochs = config.epochs_for(steps_per_epoch)
-    optimizer, scheduler = _optimiser(model, config, steps_per_epoch * epochs)
+    optimizer, scheduler = _optimiser(detector, config, steps_per_epoch * epochs)
     amp = config.optim.mixed_precision and proc.device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     start_epoch, history = 0, []
     if resume is not None:
-        model.load_state_dict(resume["model"])
+        detector.load_state_dict(resume["model"])
         optimizer.load_state_dict(resume["optimizer"])
         scheduler.load_state_dict(resume["scheduler"])
         if resume.get("scaler"):
@@ -117,24 +141,27 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
         resumes = []
 
     database = _database(config, data) if config.augment.copy_paste else None
-    dataset = TrainingDataset(data.frames, data.targets, data.reader, config, database)
+    dataset = TrainingDataset(data.frames, data.targets, data.reader, config, database, camera=cameras)
+    camera_dict = camera.to_dict() if camera is not None else None
     summary = {
-        "format": "cm3d-train-run", "preset": config.preset, "config": config.to_dict(),
-        "classes": list(config.classes), "parameters": count_parameters(model), "device": str(proc.device),
+        "format": "cm3d-train-run", "preset": config.preset, "model": model, "camera_config": camera_dict,
+        "config": config.to_dict(),
+        "classes": list(config.classes), "parameters": count_parameters(detector), "device": str(proc.device),
         "world_size": proc.world_size, "batch_size": batch, "steps_per_epoch": steps_per_epoch, "epochs_planned": epochs,
         "targets": data.description, "targets_sha256": digest, "num_frames": len(data.frames), "frames": frames_json,
         "init": init_report_dict, "copy_paste_objects": len(database) if database is not None else None,
         "resumed_at": resumes,
     }
     if proc.is_main:
-        logger.info("training %s on %d frames (%s), %d parameters, %d epochs of %d steps (batch %d), %s, %d process(es)",
-                    config.preset, len(data.frames), data.description.get("asset", "targets"), summary["parameters"],
+        logger.info("training %s %s%s on %d frames (%s), %d parameters, %d epochs of %d steps (batch %d), %s, %d process(es)",
+                    model, config.preset, f" (camera preset {camera.preset})" if camera is not None else "", len(data.frames),
+                    data.description.get("asset", "targets"), summary["parameters"],
                     epochs, steps_per_epoch, batch, proc.device, proc.world_size)
     started = time.perf_counter()
     previous_seconds = float(sum(h.get("seconds", 0.0) for h in history))
     empty: set[FrameRef] = set()
     for epoch in range(start_epoch, epochs):
-        record = _run_epoch(net, model, dataset, optimizer, scheduler, scaler, config, proc, epoch, batch, amp, empty)
+        record = _run_epoch(net, detector, model, dataset, optimizer, scheduler, scaler, config, proc, epoch, batch, amp, empty)
         history.append(record)
         if proc.is_main:
             logger.info("epoch %d/%d  loss %.4f (heatmap %.4f, offset %.4f, z %.4f, size %.4f, rotation %.4f, "
@@ -142,7 +169,8 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
                         record["heatmap"], record["offset"], record["z"], record["size"], record["rotation"],
                         record["velocity"], record["lr"], record["frames_per_s"], record["seconds"])
             save_checkpoint(ckpt_path, {
-                "config": config.to_dict(), "epoch": epoch + 1, "model": model.state_dict(),
+                "config": config.to_dict(), "model_kind": model, "camera_config": camera_dict,
+                "epoch": epoch + 1, "model": detector.state_dict(),
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict() if amp else None, "history": history, "frames": frames_json,
                 "targets_sha256": digest, "init": init_report_dict, "resumed_at": resumes,
@@ -156,7 +184,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
     return TrainResult(ckpt_path, out / SUMMARY_NAME, history, seconds, start_epoch)
 
 
-def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, optimizer: torch.optim.Optimizer,
+def _run_epoch(net: nn.Module, model: nn.Module, kind: str, dataset: TrainingDataset, optimizer: torch.optim.Optimizer,
                scheduler: Any, scaler: torch.amp.GradScaler, config: TrainingConfig, proc: ProcessInfo, epoch: int,
                batch: int, amp: bool, empty: set[FrameRef]) -> dict[str, Any]:
     sampler = EpochBatchSampler(len(dataset), batch, seed=config.optim.seed, epoch=epoch, rank=proc.rank,
@@ -174,7 +202,7 @@ def _run_epoch(net: nn.Module, model: CenterPoint, dataset: TrainingDataset, opt
         frames = frames.to(proc.device)
         autocast = torch.autocast("cuda", dtype=torch.float16) if amp else nullcontext()
         with autocast:
-            output = net(frames.points, frames.batch_index, frames.size)
+            output = forward_model(net, kind, frames.points, frames.batch_index, frames.size, frames.camera)
         terms = centerpoint_loss(output, frames.targets, config.loss, count_reducer=reducer)
         # DDP averages gradients over processes; the loss is already normalised by global counts
         scaler.scale(terms["loss"] * proc.world_size).backward()
@@ -240,9 +268,23 @@ def _frames_json(frames: list[FrameRef]) -> dict[str, list[int]]:
     return out
 
 
+def check_camera_training(config: TrainingConfig, model: str, camera: CameraConfig | None) -> None:
+    """Raise TrainingConfigError for a model kind / camera config / augmentation combination that cannot train.
+
+    A camera model with copy-paste is refused rather than silently changed: pasted LiDAR
+    objects have no pixels, so the image would contradict the points (`cm3d train`'s
+    `--copy-paste auto` resolves to off for camera models).
+    """
+    check_model_kind(model, camera)
+    if model in CAMERA_MODELS and config.augment.copy_paste:
+        raise TrainingConfigError("augment.copy_paste (--copy-paste)", True,
+                                  f"a {model} model cannot train with copy-paste: pasted LiDAR objects have no pixels")
+
+
 def existing_run(out_dir: str | Path, config: TrainingConfig, data: TrainingSet, init: str | Path | None = None, *,
-                 replace: bool = False) -> dict[str, Any] | None:
-    """The checkpoint in `out_dir` when it belongs to this run (same config, frames, targets and init), else None.
+                 replace: bool = False, model: str = "centerpoint", camera: CameraConfig | None = None) -> dict[str, Any] | None:
+    """The checkpoint in `out_dir` when it belongs to this run (same config, frames, targets, init, model kind
+    and camera config), else None.
 
     Raises:
         CheckpointError: the folder holds another run and `replace` is False.
@@ -252,9 +294,12 @@ def existing_run(out_dir: str | Path, config: TrainingConfig, data: TrainingSet,
         return None
     doc = read_checkpoint(path)
     stored = checkpoint_config(doc, path)
+    stored_kind = checkpoint_model_kind(doc, path)
     init_sha = file_sha256(init) if init is not None else None
     stored_init = (doc.get("init") or {}).get("sha256")
-    what = ("its config differs" if stored != config else
+    what = (f"it holds a {stored_kind} model, not a {model}" if stored_kind != model else
+            "its camera config differs" if checkpoint_camera_config(doc, path) != camera else
+            "its config differs" if stored != config else
             "it was trained on other frames" if doc.get("frames") != _frames_json(data.frames) else
             "its targets differ" if doc.get("targets_sha256") != data.digest() else
             "it was initialised from another checkpoint" if stored_init != init_sha else None)
