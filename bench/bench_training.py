@@ -1,4 +1,5 @@
-"""Detector throughput: training frames/s and inference ms/frame, tiny and nuscenes presets.
+"""Detector throughput: training frames/s and inference ms/frame per model (CenterPoint, BEVFusion,
+BEVFusion-C), tiny and nuscenes presets.
 
 Frames are synthetic keyframes read through the trainer's own FrameReader: the tiny preset takes
 3 sweeps (~90k points), the nuscenes preset 10 sweeps (~300k points, nuScenes density). Per
@@ -9,8 +10,12 @@ weights, so decoding is timed at its worst: every heatmap cell sits at the 0.1 p
 top 1000 per task all pass the score threshold and reach NMS (a trained tiny model decodes
 in ~8 ms here). On CUDA training runs with
 fp16 autocast as the trainer does. Reference: pillarisation of the same points by a plain
-per-point Python grouping (the tests' oracle) against the tensor-op Pillarizer.
+per-point Python grouping (the tests' oracle) against the tensor-op Pillarizer. The camera models
+read the keyframe's 6 images at the camera preset's size (tiny with the tiny preset, nuscenes
+with the nuscenes one: 256 x 704) on top of the LiDAR, so their loading figure includes decoding,
+resizing and normalising the images.
 Writes bench/results/training.json. Run: python bench/bench_training.py [--device cpu|cuda|all]
+[--models centerpoint,bevfusion,bevfusion-c] [--presets tiny,nuscenes] [--name training]
 """
 
 from __future__ import annotations
@@ -29,11 +34,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import write_results  # noqa: E402
 from cm3d_pipeline.synth.config import SynthConfig  # noqa: E402
 from cm3d_pipeline.synth.generate import generate_scene  # noqa: E402
+from cm3d_pipeline.training.camera_config import MODEL_KINDS, load_camera_preset  # noqa: E402
+from cm3d_pipeline.training.camera_data import CameraData  # noqa: E402
 from cm3d_pipeline.training.config import TrainingConfig  # noqa: E402
 from cm3d_pipeline.training.dataset import TrainingDataset, collate  # noqa: E402
 from cm3d_pipeline.training.decode import decode_detections  # noqa: E402
 from cm3d_pipeline.training.losses import centerpoint_loss  # noqa: E402
-from cm3d_pipeline.training.model import build_centerpoint, count_parameters  # noqa: E402
+from cm3d_pipeline.training.fusion import build_model, forward_model  # noqa: E402
+from cm3d_pipeline.training.model import count_parameters  # noqa: E402
 from cm3d_pipeline.training.pillars import Pillarizer  # noqa: E402
 from cm3d_pipeline.training.training_set import build_training_set  # noqa: E402
 from tests.training._data import reference_pillar_groups, store_ground_truth  # noqa: E402
@@ -57,15 +65,16 @@ def _timed(fn, device: torch.device, repeats: int) -> float:
     return float(np.median(times))
 
 
-def bench_preset(name: str, root: Path, device: torch.device, repeats: int) -> dict:
+def bench_preset(name: str, root: Path, device: torch.device, repeats: int, kind: str = "centerpoint") -> dict:
     config = TrainingConfig.preset_config(name)
+    camera = load_camera_preset("tiny" if name == "tiny" else "nuscenes") if kind != "centerpoint" else None
     data = build_training_set(root / "logs", root / "labels", "ground_truth_boxes", config, scenes=["bench"])
+    cameras = CameraData(data.reader, camera) if camera is not None else None
     ref = data.frames[-1]  # the last keyframe has the preset's full number of past sweeps
-    dataset = TrainingDataset([ref] * config.optim.batch_size, data.targets, data.reader, config)
-    points = data.reader.points(ref)
+    dataset = TrainingDataset([ref] * config.optim.batch_size, data.targets, data.reader, config, camera=cameras)
     load_s = _timed(lambda: dataset[(0, 1)], torch.device("cpu"), repeats)
     batch = collate([dataset[(i, 0)] for i in range(config.optim.batch_size)]).to(device)
-    model = build_centerpoint(config, seed=0).to(device)
+    model = build_model(kind, config, camera, seed=0).to(device)
     opt = torch.optim.AdamW(model.parameters(), 1e-4, weight_decay=0.01)
     amp = device.type == "cuda" and config.optim.mixed_precision
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
@@ -73,7 +82,7 @@ def bench_preset(name: str, root: Path, device: torch.device, repeats: int) -> d
     def step() -> None:
         model.train()
         with torch.autocast("cuda", dtype=torch.float16) if amp else nullcontext():
-            out = model(batch.points, batch.batch_index, batch.size)
+            out = forward_model(model, kind, batch.points, batch.batch_index, batch.size, batch.camera)
         loss = centerpoint_loss(out, batch.targets, config.loss)["loss"]
         scaler.scale(loss).backward()
         scaler.unscale_(opt)
@@ -83,17 +92,18 @@ def bench_preset(name: str, root: Path, device: torch.device, repeats: int) -> d
         opt.zero_grad(set_to_none=True)
 
     step_s = _timed(step, device, repeats)
-    one = torch.from_numpy(points).to(device)
-    index = torch.zeros(len(points), dtype=torch.int64, device=device)
+    plain = TrainingDataset([ref], data.targets, data.reader, config, camera=cameras, augment=False)
+    one = collate([plain[0]]).to(device)  # inference input: the frame as stored, no augmentation
 
     model.eval()
     with torch.no_grad():
-        forward_s = _timed(lambda: model(one, index, 1), device, repeats)
-        out = model(one, index, 1)
+        forward_s = _timed(lambda: forward_model(model, kind, one.points, one.batch_index, 1, one.camera), device, repeats)
+        out = forward_model(model, kind, one.points, one.batch_index, 1, one.camera)
         decode_s = _timed(lambda: decode_detections(out, config), device, repeats)
-    pillarize_s = _timed(lambda: Pillarizer(config.grid).eval()(one, index, 1), device, repeats)
+    pillarize_s = _timed(lambda: Pillarizer(config.grid).eval()(one.points, one.batch_index, 1), device, repeats)
     return {
-        "points_per_frame": int(len(points)), "sweeps": config.data.num_sweeps, "parameters": count_parameters(model),
+        "model": kind, "camera_preset": camera.preset if camera is not None else None,
+        "points_per_frame": int(len(one.points)), "sweeps": config.data.num_sweeps, "parameters": count_parameters(model),
         "grid": list(config.grid.grid_shape), "head": list(config.head_shape), "batch_size": config.optim.batch_size,
         "mixed_precision": amp,
         "train_frames_per_s": config.optim.batch_size / step_s, "train_step_s": step_s,
@@ -121,7 +131,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="all", help="cpu, cuda, or all (cpu, plus cuda when available)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--models", default=",".join(MODEL_KINDS), help="comma-separated model kinds (default: all three)")
+    parser.add_argument("--presets", default="tiny,nuscenes", help="comma-separated presets (default tiny,nuscenes)")
+    parser.add_argument("--name", default="training", help="results file under bench/results (default training)")
     args = parser.parse_args()
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    unknown = sorted(set(models) - set(MODEL_KINDS))
+    if unknown:
+        parser.error(f"--models: unknown model {unknown[0]!r} (choose from {', '.join(MODEL_KINDS)})")
     devices = ["cpu", "cuda"] if args.device == "all" else [args.device]
     devices = [d for d in devices if d == "cpu" or torch.cuda.is_available()]
     figures: dict = {"torch": torch.__version__, "threads": torch.get_num_threads(), "devices": {}}
@@ -137,14 +154,17 @@ def main() -> None:
         for dev in devices:
             device = torch.device(dev)
             name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-            figures["devices"][dev] = {"name": name, "presets": {}}
-            for preset in ("tiny", "nuscenes"):
-                f = bench_preset(preset, root, device, args.repeats if device.type == "cuda" or preset == "tiny" else 2)
-                figures["devices"][dev]["presets"][preset] = f
-                print(f"{name:>24} {preset:>8}: train {f['train_frames_per_s']:6.2f} frames/s (batch {f['batch_size']}), "
-                      f"inference {f['inference_ms_per_frame']:7.1f} ms/frame (forward {f['forward_ms_per_frame']:.1f}), loading {f['frame_loading_ms']:6.1f} ms/frame, "
-                      f"{f['points_per_frame']} points")
-    path = write_results("training", figures)
+            figures["devices"][dev] = {"name": name, "presets": {}, "models": {}}
+            for kind in models:
+                for preset in [p.strip() for p in args.presets.split(",") if p.strip()]:
+                    f = bench_preset(preset, root, device, args.repeats if device.type == "cuda" or preset == "tiny" else 2, kind)
+                    if kind == "centerpoint":  # the figures earlier results files hold
+                        figures["devices"][dev]["presets"][preset] = f
+                    figures["devices"][dev]["models"].setdefault(kind, {})[preset] = f
+                    print(f"{name:>24} {kind:>11} {preset:>8}: train {f['train_frames_per_s']:6.2f} frames/s (batch {f['batch_size']}), "
+                          f"inference {f['inference_ms_per_frame']:7.1f} ms/frame (forward {f['forward_ms_per_frame']:.1f}), "
+                          f"loading {f['frame_loading_ms']:6.1f} ms/frame, {f['points_per_frame']} points")
+    path = write_results(args.name, figures)
     print(f"written to {path}")
 
 
