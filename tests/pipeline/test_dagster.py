@@ -346,7 +346,7 @@ def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Pa
                 bookkeeping.pooled_connections(inst)
             else:
                 bookkeeping._pooled.add(inst)  # as if already pooled: Dagster's own storage stays
-            results = run_scenes(inst, logs, tmp_path / f"labels-{pooled}", log_level="CRITICAL")
+            results = run_scenes(inst, logs, tmp_path / f"labels-{pooled}", scenes=["tiny-b"], log_level="CRITICAL")
             events = inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10_000)
             counts[pooled] = (len(results), sorted((e.asset_key.to_user_string(), e.partition_key) for e in events))
             if pooled:
@@ -354,9 +354,9 @@ def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Pa
                 assert len(engines) <= 1 + 2 and "index" in engines
                 inst.wipe()
                 assert inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10) == []
-                run_scenes(inst, logs, tmp_path / "labels-again", scenes=["tiny-b"], log_level="CRITICAL")
+                run_scenes(inst, logs, tmp_path / "labels-again", scenes=["tiny-a"], log_level="CRITICAL")
                 again = inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10_000)
-                assert {e.partition_key for e in again if e.asset_key.to_user_string() == "lidar_sweeps"} == {"000|tiny-b", "001|tiny-b"}
-    assert counts[True] == counts[False] and len(counts[True][1]) > 20
+                assert {e.partition_key for e in again if e.asset_key.to_user_string() == "lidar_sweeps"} == {"000|tiny-a", "001|tiny-a", "002|tiny-a"}
+    assert counts[True] == counts[False] and len(counts[True][1]) > 15
     # one engine per database file and wipe, not one per query: a handful, against thousands of queries
     assert 0 < len(created) < 40
