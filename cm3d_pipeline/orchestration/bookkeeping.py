@@ -70,10 +70,16 @@ def pooled_connections(instance: dg.DagsterInstance) -> None:
     _pooled.add(instance)
 
 
-def _is_sqlite_event_log(storage: Any) -> bool:
-    from dagster._core.storage.event_log.sqlite.sqlite_event_log import SqliteEventLogStorage
+# Dagster 1.13's SQLite event log, spelled here so that run-time code imports nothing private
+# (tests/dagster_internals.py re-exports the originals and a test pins these to them).
+SQLITE_EVENT_LOG_CLASS = ("dagster._core.storage.event_log.sqlite.sqlite_event_log", "SqliteEventLogStorage")
+SQLITE_INDEX_SHARD = "index"
+SQLITE_BUSY_TIMEOUT_S = 30
 
-    return type(storage) is SqliteEventLogStorage  # not a subclass: its _connect may differ
+
+def _is_sqlite_event_log(storage: Any) -> bool:
+    """Dagster's own SQLite event log (not a subclass: its _connect may differ)."""
+    return (type(storage).__module__, type(storage).__name__) == SQLITE_EVENT_LOG_CLASS
 
 
 class _SqliteEngines:
@@ -107,12 +113,10 @@ class _SqliteEngines:
         self.storage.dispose = dispose
 
     def has_table(self, table_name: str) -> bool:
-        from dagster._core.storage.event_log.sqlite.sqlite_event_log import INDEX_SHARD_NAME
-
         with self.lock:
             if table_name in self.tables:
                 return True
-            engine = self.engine(INDEX_SHARD_NAME)
+            engine = self.engine(SQLITE_INDEX_SHARD)
             with engine.connect() as conn:
                 found = bool(engine.dialect.has_table(conn, table_name))
             if found:
@@ -120,25 +124,22 @@ class _SqliteEngines:
             return found
 
     def engine(self, shard: str) -> Engine:
-        from dagster._core.storage.event_log.sqlite.sqlite_event_log import INDEX_SHARD_NAME
-        from dagster._core.storage.sqlite import SQLITE_BUSY_TIMEOUT_SECONDS
-
         storage = self.storage
         engine = self.engines.get(shard)
         if engine is not None and (shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard))):
             self.engines.pop(shard).dispose()
             engine = None
-        if engine is None and shard == INDEX_SHARD_NAME:
+        if engine is None and shard == SQLITE_INDEX_SHARD:
             self.tables.clear()
         if engine is None:
             engine = create_engine(storage.conn_string_for_shard(shard), pool_size=1, max_overflow=POOL_OVERFLOW,
-                                   connect_args={"timeout": SQLITE_BUSY_TIMEOUT_SECONDS})
+                                   connect_args={"timeout": SQLITE_BUSY_TIMEOUT_S})
             if shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard)):
                 storage._initdb(engine)
                 storage._initialized_dbs.add(shard)
             self.engines[shard] = engine
         self.engines.move_to_end(shard)
-        runs = [k for k in self.engines if k != INDEX_SHARD_NAME]
+        runs = [k for k in self.engines if k != SQLITE_INDEX_SHARD]
         for old in runs[:-SQLITE_RUN_ENGINES]:
             self.engines.pop(old).dispose()
         return engine

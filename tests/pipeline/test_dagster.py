@@ -327,6 +327,17 @@ def test_frame_metadata_lands_per_partition_and_names_a_key_the_run_does_not_tar
     assert meta == {"000|scene-x": "000", "001|scene-x": "001"}
 
 
+def test_the_sqlite_event_log_bookkeeping_replaces_is_where_it_says() -> None:
+    from cm3d_pipeline.orchestration import bookkeeping
+    from tests import dagster_internals as internals
+
+    cls = internals.SqliteEventLogStorage
+    assert bookkeeping.SQLITE_EVENT_LOG_CLASS == (cls.__module__, cls.__name__)
+    assert bookkeeping.SQLITE_INDEX_SHARD == internals.SQLITE_INDEX_SHARD
+    assert bookkeeping.SQLITE_BUSY_TIMEOUT_S == internals.SQLITE_BUSY_TIMEOUT_SECONDS
+    assert all(callable(getattr(cls, name, None)) for name in ("_connect", "has_table", "dispose", "_initdb", "path_for_shard"))
+
+
 def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Path, tmp_path: Path, monkeypatch) -> None:
     """cm3d's local runs keep one engine per SQLite database (bookkeeping._SqliteEngines): the same
     events and materializations as Dagster's engine-per-query storage, a bounded number of open
