@@ -11,7 +11,8 @@ from typing import Any
 import dagster as dg
 from pydantic import PrivateAttr
 
-from cm3d_pipeline.training.config import TrainingConfig
+from cm3d_pipeline.training.camera_config import CAMERA_MODELS, MODEL_KINDS, CameraConfig, camera_preset_names, load_camera_preset
+from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 from resources.config_schema import dotted, from_dotted, overrides_class
 
 TrainingOverrides = overrides_class(TrainingConfig)
@@ -25,17 +26,23 @@ class DetectorTraining(dg.ConfigurableResource):
         overrides: TrainingConfig fields to change on top of the preset, nested as the config is
             (e.g. optim.batch_size, data.num_sweeps); empty fields keep the preset's values.
         device: "cpu" or "cuda".
-        nproc: processes per model run; > 1 trains under torchrun (one per GPU).
+        nproc: processes per model run; > 1 trains under torchrun (one per GPU; camera models train in one).
+        camera_preset: camera branch preset of the camera models (bevfusion, bevfusion-c); empty: "tiny"
+            with the tiny preset, else "nuscenes" (as `cm3d train`). Which model a stage trains is its
+            asset's (`build_training_graph(model=...)`), not a setting here.
     """
 
     preset: str = "nuscenes"
     overrides: TrainingOverrides = TrainingOverrides()  # type: ignore[valid-type]
     device: str = "cpu"
     nproc: int = 1
+    camera_preset: str = ""
     _config: TrainingConfig | None = PrivateAttr(default=None)
 
     def setup_for_execution(self, context: dg.InitResourceContext) -> None:
         self._config = self.base_config()
+        if self.camera_preset:
+            load_camera_preset(self.camera_preset)  # a bad name fails before any training
 
     def base_config(self) -> TrainingConfig:
         """The preset with the overrides (raises TrainingConfigError naming a bad field)."""
@@ -45,6 +52,15 @@ class DetectorTraining(dg.ConfigurableResource):
         """The shared config with one stage's dotted overrides (None values keep the shared ones)."""
         base = self._config if self._config is not None else self.base_config()
         return base.with_overrides(**{k: v for k, v in stage.items() if v is not None})
+
+    def camera(self, model: str) -> CameraConfig | None:
+        """The camera config of a `model` kind: None for CenterPoint (raises TrainingConfigError for an unknown kind or preset)."""
+        if model not in MODEL_KINDS:
+            raise TrainingConfigError("model", model, f"unknown model kind; available: {', '.join(MODEL_KINDS)}")
+        if model not in CAMERA_MODELS:
+            return None
+        name = self.camera_preset or ("tiny" if self.preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes")
+        return load_camera_preset(name)
 
     @classmethod
     def from_overrides(cls, preset: str = "nuscenes", overrides: dict[str, Any] | None = None, **fields: Any) -> "DetectorTraining":

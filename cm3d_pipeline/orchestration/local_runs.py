@@ -160,7 +160,8 @@ def run_training_chain(
     """Materialize the training chain in order, as training_chain_sensor launches it on a deployment.
 
     Args:
-        graph: an assets.training.TrainingGraph (default: the code location's).
+        graph: an assets.training.TrainingGraph (default: the code location's); a camera model's graph
+            reads the CenterPoint graph's assets, which must be materialized first.
         op_config: per asset name, its run config (e.g. {"pretrained_detector": {"epochs": 5}}).
         resources: overrides on top of the code location's, whose paths are set to log_dir and label_root.
         skip_materialized: resume a chain that was stopped: skip each run whose assets already have a
@@ -172,7 +173,7 @@ def run_training_chain(
     """
     graph = graph or d.TRAINING
     res = {**d.build_resources(log_dir=str(log_dir), label_root=str(label_root)), **(resources or {})}
-    everything = d.LABELING_ASSETS + graph.assets
+    everything = d.LABELING_ASSETS + graph.upstream + graph.assets  # upstream: a camera model's CenterPoint assets
     cheap_bookkeeping()
     pooled_connections(instance)
     chain = f"local-{int(time.time())}"

@@ -44,20 +44,28 @@ def evaluate_checkpoint(checkpoint: str, log_dir: str, label_root: str, frames: 
     return evaluate_box_tables(pa.concat_tables(list(pred.values())), gt, samples, max_range=max_range)
 
 
-def eval_row(model: str, budget_pct: float, init: str, round_: int, report: EvaluationReport, sha256: str) -> dict[str, Any]:
-    """One row of the table (the JSON contract's fields first)."""
+def eval_row(asset: str, budget_pct: float, init: str, round_: int, report: EvaluationReport, sha256: str,
+             model: str = "centerpoint") -> dict[str, Any]:
+    """One row of the table (the JSON contract's fields first).
+
+    `asset` names the model asset (and partition) evaluated; `model`, the kind, is in the row only
+    when it is not CenterPoint (the contract: a row without `model` is a CenterPoint).
+    """
     metrics = report.to_dict()
-    return {"budget_pct": budget_pct, "init": init, "round": round_, "mAP": float(metrics["mAP"]),
-            "NDS": float(metrics["NDS"]), "model": model, "checkpoint_sha256": sha256,
-            "per_class_AP": {c: float(np.mean(list(v.values()))) for c, v in report.metrics.label_aps.items()},
-            "samples": report.num_samples}
+    row = {"budget_pct": budget_pct, "init": init, "round": round_, "mAP": float(metrics["mAP"]),
+           "NDS": float(metrics["NDS"]), "asset": asset, "checkpoint_sha256": sha256,
+           "per_class_AP": {c: float(np.mean(list(v.values()))) for c, v in report.metrics.label_aps.items()},
+           "samples": report.num_samples}
+    if model != "centerpoint":
+        row["model"] = model
+    return row
 
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a Markdown table, by budget then init then round."""
-    lines = ["| budget | init | round | mAP | NDS | model |", "|---|---|---|---|---|---|"]
+    lines = ["| budget | init | round | mAP | NDS | asset |", "|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["budget_pct"], r["init"], r["round"])):
-        lines.append(f"| {r['budget_pct']:g} % | {r['init']} | {r['round']} | {r['mAP']:.3f} | {r['NDS']:.3f} | {r['model']} |")
+        lines.append(f"| {r['budget_pct']:g} % | {r['init']} | {r['round']} | {r['mAP']:.3f} | {r['NDS']:.3f} | {r['asset']} |")
     return "\n".join(lines)
 
 

@@ -16,6 +16,7 @@ import pyarrow as pa
 from cm3d_pipeline import paths
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.storage import as_path, is_remote
+from cm3d_pipeline.training.camera_config import CameraConfig
 from cm3d_pipeline.training.config import TrainingConfig
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef
@@ -50,17 +51,19 @@ def split_scenes(manifests: Mapping[str, Mapping[str, Any]], config: SplitConfig
 
 def train_stage(asset: str, partition: str | None, config: TrainingConfig, *, log_dir: str | Path, label_root: str | Path,
                 targets: str, frames: Sequence[FrameRef], init: Mapping[str, Any] | None = None, device: str = "cpu",
-                nproc: int = 1) -> dict[str, Any]:
-    """Train one model of the DAG and return its record (with the asset and partition)."""
+                nproc: int = 1, model: str = "centerpoint", camera: CameraConfig | None = None) -> dict[str, Any]:
+    """Train one model of the DAG (of kind `model`; `camera` for the camera kinds) and return its record
+    (with the asset and partition; `init` names the checkpoint, asset and partition it started from)."""
     run_dir, artifacts = model_dirs(label_root, asset, partition)
     record = train_model(config, log_dir=log_dir, label_root=label_root, targets=targets, frames=frames, run_dir=run_dir,
-                         artifact_dir=artifacts, init=dict(init) if init else None, device=device, nproc=nproc)
+                         artifact_dir=artifacts, init=dict(init) if init else None, device=device, nproc=nproc,
+                         model=model, camera=camera)
     return {"asset": asset, "partition": partition, **record}
 
 
 def teacher_predictions(teacher: Mapping[str, Any], frames: Sequence[FrameRef], *, log_dir: str | Path,
                         label_root: str | Path, device: str = "cpu") -> dict[FrameRef, pa.Table]:
-    """The teacher's detections per frame; `source` records the checkpoint ("centerpoint@<sha256[:12]>")."""
+    """The teacher's detections per frame; `source` records the kind and checkpoint ("centerpoint@<sha256[:12]>")."""
     if not frames:
         return {}
     detector = load_detector(teacher["checkpoint"], device)
@@ -69,7 +72,7 @@ def teacher_predictions(teacher: Mapping[str, Any], frames: Sequence[FrameRef], 
         tables = predict_frames(detector, reader, frames)
     finally:
         reader.close()
-    tag = f"centerpoint@{teacher['sha256'][:12]}"
+    tag = f"{detector.kind}@{teacher['sha256'][:12]}"
     return {ref: t.set_column(t.schema.get_field_index("source"), "source", pa.array([tag] * t.num_rows, pa.string()))
             for ref, t in tables.items()}
 
@@ -101,7 +104,7 @@ def evaluation_rows(models: Sequence[tuple[str, float, str, int, Mapping[str, An
     for name, budget, init, round_, record in models:
         report = evaluate_checkpoint(record["checkpoint"], str(log_dir), str(label_root), list(split.val_frames),
                                      max_range=max_range, device=device)
-        rows.append(eval_row(name, budget, init, round_, report, record["sha256"]))
+        rows.append(eval_row(name, budget, init, round_, report, record["sha256"], record.get("model", "centerpoint")))
         logger.info("%s: val mAP %.3f NDS %.3f", name, rows[-1]["mAP"], rows[-1]["NDS"])
     return rows
 

@@ -169,3 +169,28 @@ def test_bad_splits_and_missing_labels_fail_before_training(world: dict, tmp_pat
     with pytest.raises(Exception, match=r"'fused_pseudo_labels': 1 of the 6 frames have no stored boxes \(synth-0001/002\)"):
         run_training_chain(instance, root / "logs", root / "labels", build_training_graph(BUDGETS), op_config=OPS, **chain)
     assert LabelStore(root / "labels").read("pretrained_detector")["sha256"] == before  # nothing was replaced
+
+
+def test_camera_model_graphs_are_siblings_on_the_centerpoint_split() -> None:
+    """Prefixed assets and jobs; BEVFusion's pre-training reads CenterPoint's pretrained_detector, BEVFusion-C's does not."""
+    lidar = build_training_graph(BUDGETS, rounds=1)
+    fusion = build_training_graph(BUDGETS, rounds=1, model="bevfusion", lidar=lidar)
+    camera = build_training_graph(BUDGETS, rounds=1, model="bevfusion-c", lidar=lidar)
+    assert [a.key.path[-1] for a in camera.assets] == [
+        "bevfusion_c_pretrained_detector", "bevfusion_c_finetuned_detector", "bevfusion_c_scratch_detector",
+        "bevfusion_c_detector_predictions", "bevfusion_c_self_training_labels", "bevfusion_c_self_trained_detector",
+        "bevfusion_c_detector_eval"]
+    assert [s.job_name for s in fusion.stages][:2] == ["bevfusion_training_job", "bevfusion_finetune_job"]
+
+    def inputs(graph, name: str) -> set[str]:
+        asset = next(a for a in graph.assets if a.key.path[-1] == name)
+        return {k.path[-1] for k in asset.keys_by_input_name.values()} - {"fused_pseudo_labels", "ground_truth_boxes"}  # deps
+
+    assert inputs(fusion, "bevfusion_pretrained_detector") == {"training_split", "pretrained_detector"}
+    assert inputs(camera, "bevfusion_c_pretrained_detector") == {"training_split"}
+    assert inputs(camera, "bevfusion_c_finetuned_detector") == {"training_split", "bevfusion_c_pretrained_detector"}
+    assert "training_split" not in {a.key.path[-1] for a in fusion.assets} and fusion.upstream == lidar.assets
+    with pytest.raises(ValueError, match="needs the centerpoint graph"):
+        build_training_graph(BUDGETS, model="bevfusion")
+    with pytest.raises(ValueError, match="not among the centerpoint graph"):
+        build_training_graph(("5pct",), model="bevfusion-c", lidar=lidar)

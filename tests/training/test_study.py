@@ -70,6 +70,54 @@ def test_smoke_study_stopped_and_resumed_writes_the_table_through_dagster(tmp_pa
     assert (out / "dagster").is_dir() and (out / "labels" / "_models" / "pretrained_detector" / "checkpoints").is_dir()
 
 
+def test_unknown_or_incomplete_models_fail_before_generation(tmp_path: Path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr("cm3d_pipeline.synth.generate_scenes", lambda *a, **k: pytest.fail("generated before checking --models"))
+    out = tmp_path / "study"
+    for models, message in (("centerpoint,foo", "--models: unknown model 'foo'"), ("bevfusion", "must include centerpoint"),
+                            ("centerpoint,centerpoint", "names a model twice")):
+        assert cli.main(["study", "label-efficiency", "--out", str(out), "--preset", "smoke", "--models", models]) == 2
+        assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_smoke_study_with_camera_models_adds_their_rows_and_lineage(tmp_path: Path, capsys) -> None:
+    """--models: a camera model's chain on CenterPoint's split; rows with `model`, its zero-shot row, its lineage.
+
+    (BEVFusion-C's graph is the same factory without the init edge: test_dagster_training checks its shape.)"""
+    from cm3d_pipeline.labelstore import LabelStore
+
+    out = tmp_path / "study"
+    argv = ["study", "label-efficiency", "--out", str(out), "--preset", "smoke", "--budgets", "100", "--rounds", "0",
+            "--models", "bevfusion,centerpoint"]
+    assert cli.main(argv) == 0
+    doc = json.loads((out / "label_efficiency.json").read_text())
+    assert doc["models"] == ["centerpoint", "bevfusion"]  # centerpoint first: it owns the split
+    keys = {(r.get("model", "centerpoint"), r["budget_pct"], r["init"]) for r in doc["rows"]}
+    assert keys == {("centerpoint", 100.0, "scratch"), ("centerpoint", 100.0, "pseudo_pretrained"),
+                    ("bevfusion", 100.0, "scratch"), ("bevfusion", 100.0, "pseudo_pretrained"), ("bevfusion", 0.0, "pseudo_pretrained")}
+    assert not any("model" in r for r in doc["rows"] if r["asset"] in ("scratch_detector[100pct]", "finetuned_detector[100pct]"))
+    assert {r["asset"] for r in doc["rows"] if r["budget_pct"] == 0} == {"bevfusion_pretrained_detector"}
+    assert doc["zero_shot"]["asset"] == "pretrained_detector"
+    md = (out / "label_efficiency.md").read_text()
+    assert "\nbevfusion (pre-trained zero-shot mAP" in md
+    # lineage: BEVFusion started from CenterPoint's pretrained_detector, on the same split
+    store = LabelStore(out / "labels")
+    lidar, fusion = store.read("pretrained_detector"), store.read("bevfusion_pretrained_detector")
+    assert (lidar["model"], fusion["model"]) == ("centerpoint", "bevfusion") and fusion["frames"] == lidar["frames"]
+    assert fusion["init"]["sha256"] == lidar["sha256"] and fusion["init"]["checkpoint"] == lidar["checkpoint"]
+    assert fusion["init"]["asset"] == "pretrained_detector" and fusion["init"]["model"] == "centerpoint"
+    assert store.read("bevfusion_scratch_detector", "100pct")["init"] is None
+    assert store.read("bevfusion_finetuned_detector", "100pct")["init"]["sha256"] == fusion["sha256"]
+    import dagster as dg
+    instance = dg.DagsterInstance.from_config(str(out / "dagster"))
+    meta = instance.get_latest_materialization_event(dg.AssetKey("bevfusion_pretrained_detector")).asset_materialization.metadata
+    assert meta["init_asset"].value == "pretrained_detector" and meta["init_sha256"].value == lidar["sha256"]
+    assert meta["init_checkpoint"].value == lidar["checkpoint"] and meta["model"].value == "bevfusion"
+    capsys.readouterr()
+    assert cli.main(argv[:-1] + ["centerpoint", "--resume"]) == 2  # --models is one of the options a resume must repeat
+    assert "has models ['centerpoint', 'bevfusion'], not ['centerpoint']" in capsys.readouterr().err
+
+
 @pytest.mark.study
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ci_study_pretraining_beats_scratch_at_the_smallest_budget(tmp_path: Path, seed: int) -> None:
