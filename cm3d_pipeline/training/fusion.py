@@ -31,7 +31,7 @@ from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.head import CenterHead, DetectorOutput
 from cm3d_pipeline.training.image_backbone import ImageFPN, ResNetBackbone
-from cm3d_pipeline.training.model import CenterPoint, build_centerpoint
+from cm3d_pipeline.training.model import CenterPoint, build_bev_decoder, build_centerpoint
 from cm3d_pipeline.training.pillars import PillarFeatureNet, Pillarizer, scatter_to_bev
 from cm3d_pipeline.training.view_transform import LSSViewTransform
 
@@ -234,27 +234,19 @@ def _seeded(seed: int | None, build: Callable[[], M]) -> M:
         return build()
 
 
-def _decoder(config: TrainingConfig, in_channels: int) -> tuple[SecondBackbone, SecondFPN, CenterHead]:
-    """CenterPoint's backbone, neck and head over a canvas of `in_channels`."""
-    m = config.model
-    backbone = SecondBackbone(in_channels, m.backbone_layers, m.backbone_strides, m.backbone_filters, m.batchnorm_momentum)
-    neck = SecondFPN(backbone.out_channels, m.upsample_strides, m.upsample_filters, m.batchnorm_momentum)
-    return backbone, neck, CenterHead(neck.out_channels, config.data.task_groups, m)
-
-
 def _build_bevfusion(config: TrainingConfig, camera_config: CameraConfig) -> BEVFusion:
     m = config.model
     encoder = PillarFeatureNet(m.pfn_filters, config.grid, m.batchnorm_momentum)
     camera = build_camera_branch(config, camera_config)
     fuser = ConvFuser(encoder.out_channels + camera.view_transform.out_channels, camera_config.fuser_channels,
                       m.batchnorm_momentum)
-    return BEVFusion(Pillarizer(config.grid), encoder, camera, fuser, *_decoder(config, fuser.out_channels), config,
+    return BEVFusion(Pillarizer(config.grid), encoder, camera, fuser, *build_bev_decoder(config, fuser.out_channels), config,
                      camera_config)
 
 
 def _build_bevfusion_c(config: TrainingConfig, camera_config: CameraConfig) -> BEVFusionC:
     camera = build_camera_branch(config, camera_config)
-    return BEVFusionC(camera, *_decoder(config, camera.view_transform.out_channels), config, camera_config)
+    return BEVFusionC(camera, *build_bev_decoder(config, camera.view_transform.out_channels), config, camera_config)
 
 
 # -- models by kind ---------------------------------------------------------------------------

@@ -67,12 +67,16 @@ def build_centerpoint(config: TrainingConfig, *, seed: int | None = None) -> Cen
 
 
 def _build(config: TrainingConfig) -> CenterPoint:
+    encoder = PillarFeatureNet(config.model.pfn_filters, config.grid, config.model.batchnorm_momentum)
+    return CenterPoint(Pillarizer(config.grid), encoder, *build_bev_decoder(config, encoder.out_channels), config)
+
+
+def build_bev_decoder(config: TrainingConfig, in_channels: int) -> tuple[SecondBackbone, SecondFPN, CenterHead]:
+    """The BEV backbone, neck and head of a config over a canvas of `in_channels` (every student shares them)."""
     m = config.model
-    encoder = PillarFeatureNet(m.pfn_filters, config.grid, m.batchnorm_momentum)
-    backbone = SecondBackbone(encoder.out_channels, m.backbone_layers, m.backbone_strides, m.backbone_filters, m.batchnorm_momentum)
+    backbone = SecondBackbone(in_channels, m.backbone_layers, m.backbone_strides, m.backbone_filters, m.batchnorm_momentum)
     neck = SecondFPN(backbone.out_channels, m.upsample_strides, m.upsample_filters, m.batchnorm_momentum)
-    head = CenterHead(neck.out_channels, config.data.task_groups, m)
-    return CenterPoint(Pillarizer(config.grid), encoder, backbone, neck, head, config)
+    return backbone, neck, CenterHead(neck.out_channels, config.data.task_groups, m)
 
 
 def count_parameters(model: nn.Module) -> int:
