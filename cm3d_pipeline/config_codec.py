@@ -10,10 +10,12 @@ validate their own ranges in `__post_init__`; the codec only checks shape and na
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import types
 import typing
 from functools import cache
+from importlib import resources
 from typing import Any, TypeVar, Union
 
 from cm3d_pipeline.errors import ConfigValueError
@@ -106,3 +108,25 @@ def _decode(hint: Any, value: Any, error: type[ConfigValueError], where: str) ->
     if hint is float and value in ("inf", "-inf"):
         return float(value)
     return value
+
+
+def preset_names(folder: str) -> list[str]:
+    """Names of the JSON presets shipped in `cm3d_pipeline/data/<folder>/`."""
+    files = resources.files("cm3d_pipeline.data").joinpath(folder)
+    return sorted(p.name[: -len(".json")] for p in files.iterdir() if p.name.endswith(".json"))
+
+
+def preset_overrides(folder: str, name: str, error: type[ConfigValueError], what: str = "preset") -> dict[str, Any]:
+    """The overrides a shipped preset file holds (its `_doc` dropped).
+
+    Raises:
+        error: an unknown preset name (naming the available ones), or a file that is not a JSON object.
+    """
+    available = preset_names(folder)
+    if name not in available:
+        raise error(what, name, f"unknown preset; available: {', '.join(available)}")
+    overrides = json.loads(resources.files("cm3d_pipeline.data").joinpath(folder).joinpath(f"{name}.json").read_text())
+    if not isinstance(overrides, dict):
+        raise error(f"{what} {name}.json", overrides, "must be a JSON object")
+    overrides.pop("_doc", None)
+    return overrides

@@ -23,6 +23,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from cm3d_pipeline import config_codec
 from cm3d_pipeline.atomic import atomic_write, atomic_write_json, atomic_write_text
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.orchestration.quiet import prepare_instance_home
@@ -32,8 +33,7 @@ logger = logging.getLogger(__name__)
 
 
 def preset_names() -> list[str]:
-    folder = resources.files("cm3d_pipeline.data").joinpath("study_presets")
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
+    return config_codec.preset_names("study_presets")
 
 
 def load_preset(name: str) -> dict[str, Any]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from importlib import resources
 from typing import Any, Literal
 
 from cm3d_pipeline import config_codec
@@ -154,8 +153,7 @@ class CameraConfig:
 
 def camera_preset_names() -> list[str]:
     """Names of the shipped camera presets."""
-    folder = resources.files("cm3d_pipeline.data").joinpath(_PRESET_FOLDER)
-    return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
+    return config_codec.preset_names(_PRESET_FOLDER)
 
 
 def load_camera_preset(name: str) -> CameraConfig:
@@ -164,14 +162,7 @@ def load_camera_preset(name: str) -> CameraConfig:
     Raises:
         TrainingConfigError: an unknown preset name, or a file with unknown or invalid fields.
     """
-    available = camera_preset_names()
-    if name not in available:
-        raise TrainingConfigError("camera preset", name, f"unknown preset; available: {', '.join(available)}")
-    text = resources.files("cm3d_pipeline.data").joinpath(_PRESET_FOLDER).joinpath(f"{name}.json").read_text()
-    overrides = json.loads(text)
-    overrides.pop("_doc", None)
-    if not isinstance(overrides, dict):
-        raise TrainingConfigError(f"camera preset {name}.json", overrides, "must be a JSON object")
+    overrides = config_codec.preset_overrides(_PRESET_FOLDER, name, TrainingConfigError, "camera preset")
     data = CameraConfig().to_dict()
     unknown = sorted(set(overrides) - set(data))
     if unknown:

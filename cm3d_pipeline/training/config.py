@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from typing import Any, Literal
 
 from cm3d_pipeline import config_codec
@@ -45,6 +44,7 @@ class TrainingConfigError(ConfigValueError):
 
 
 _require = TrainingConfigError.require
+_PRESET_FOLDER = "training_presets"
 
 
 @dataclass(frozen=True)
@@ -419,12 +419,7 @@ class TrainingConfig:
     @classmethod
     def preset_config(cls, name: str) -> "TrainingConfig":
         """The named preset (a JSON file of nested overrides of the defaults)."""
-        available = preset_names()
-        if name not in available:
-            raise TrainingConfigError("preset", name, f"unknown preset; available: {', '.join(available)}")
-        text = resources.files("cm3d_pipeline.data").joinpath("training_presets").joinpath(f"{name}.json").read_text()
-        overrides = json.loads(text)
-        overrides.pop("_doc", None)
+        overrides = config_codec.preset_overrides(_PRESET_FOLDER, name, TrainingConfigError)
         data = cls().to_dict()
         for part, values in overrides.items():
             if part == "preset":
@@ -438,7 +433,6 @@ class TrainingConfig:
 
 def preset_names() -> list[str]:
     """Names of the shipped presets."""
-    folder = resources.files("cm3d_pipeline.data").joinpath("training_presets")
-    return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
+    return config_codec.preset_names(_PRESET_FOLDER)
 
 
