@@ -65,9 +65,7 @@ def decode_rle(runs: NDArray, height: int, width: int) -> NDArray:
     Raises:
         ValueError: the runs do not sum to height * width.
     """
-    runs = np.asarray(runs, dtype=np.int64)
-    if runs.sum() != height * width:
-        raise ValueError(f"RLE runs sum to {int(runs.sum())}, expected {height} x {width} = {height * width}")
+    runs = _checked_runs(runs, height, width)
     values = np.zeros(len(runs), dtype=bool)
     values[1::2] = True
     flat = np.repeat(values, runs)
@@ -84,11 +82,17 @@ def decode_rle_nearest(runs: NDArray, height: int, width: int, out_height: int, 
     Raises:
         ValueError: the runs do not sum to height * width.
     """
-    runs = np.asarray(runs, dtype=np.int64)
-    if runs.sum() != height * width:
-        raise ValueError(f"RLE runs sum to {int(runs.sum())}, expected {height} x {width} = {height * width}")
+    runs = _checked_runs(runs, height, width)
     rows = (np.arange(out_height) * height) // out_height
     cols = (np.arange(out_width) * width) // out_width
     linear = cols[None, :] * height + rows[:, None]  # column-major index of each sampled pixel
     run_index = np.searchsorted(np.cumsum(runs), linear, side="right")
     return (run_index % 2) == 1
+
+
+def _checked_runs(runs: NDArray, height: int, width: int) -> NDArray:
+    """int64 run lengths, checked to cover a (height, width) mask exactly."""
+    runs = np.asarray(runs, dtype=np.int64)
+    if runs.sum() != height * width:
+        raise ValueError(f"RLE runs sum to {int(runs.sum())}, expected {height} x {width} = {height * width}")
+    return runs
