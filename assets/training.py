@@ -19,67 +19,27 @@ the others.
 
 import base64
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Sequence
 
 import dagster as dg
-import pyarrow as pa
 
-from assets._frames import frames_by_scene
-from assets.partitions import FRAME_BACKFILL, FRAME_KEYS, FRAMES, SCENE_OF_FRAME, SCENES
+from assets.partitions import FRAME_KEYS, SCENES
 from assets.placement import GPU_OP_TAGS, GPU_POOL
+from assets.self_training import self_training_round
+from assets.training_config import (
+    ALL, GROUP, DetectorEvalRunConfig, ModelRunConfig, SplitRunConfig, model_output, round_name,
+)
+from assets.training_recipes import Recipes, RecipeModel, recipe_assets
 from cm3d_pipeline.training import report
 from cm3d_pipeline.training.camera_config import CAMERA_MODELS, MODEL_KINDS
-from cm3d_pipeline.training.frames import FrameRef
-from cm3d_pipeline.training.self_training import DEFAULT_SCORE_THRESHOLD
 from cm3d_pipeline.training.split import DEFAULT_BUDGETS_PCT, SplitConfig, TrainingSplit, budget_name, budget_pct
-from cm3d_pipeline.training.stages import (
-    GROUND_TRUTH, PSEUDO_LABELS, evaluation_rows, self_training_frame, split_scenes, teacher_predictions, train_stage,
-)
+from cm3d_pipeline.training.stages import GROUND_TRUTH, PSEUDO_LABELS, evaluation_rows, split_scenes, train_stage
 from resources.label_store import LabelStoreRoot
 from resources.sensor_logs import SensorLogStore
 from resources.training import DetectorTraining
 
-GROUP = "training"
 CHAIN_TAG = "cm3d/training_chain"
 DEFAULT_BUDGETS = tuple(budget_name(p) for p in DEFAULT_BUDGETS_PCT)
-ALL = dg.AllPartitionMapping()
-
-
-class SplitRunConfig(dg.Config):
-    """How training_split divides the registered scenes (budgets are the partitions of the model assets)."""
-
-    val_fraction: float = 0.2
-    val_scenes: list[str] = []
-    train_scenes: list[str] = []
-    seed: int = 0
-    sampling: str = "uniform"
-
-
-class ModelRunConfig(dg.Config):
-    """One model stage's schedule on top of the shared DetectorTraining settings (a field left out keeps it)."""
-
-    epochs: Optional[int] = None
-    min_steps: Optional[int] = None
-    lr_max: Optional[float] = None
-    copy_paste: Optional[bool] = None  # None: the stage's default (off for pseudo-labels, on for ground truth)
-
-    def overrides(self, copy_paste_default: bool) -> dict[str, Any]:
-        """The dotted TrainingConfig overrides of this stage (None values keep the shared settings)."""
-        paste = copy_paste_default if self.copy_paste is None else self.copy_paste
-        return {"optim.epochs": self.epochs, "optim.min_steps": self.min_steps, "optim.lr_max": self.lr_max,
-                "augment.copy_paste": paste}
-
-
-class SelfTrainingRunConfig(dg.Config):
-    """The self-training rule's score threshold (teacher detections kept at or above it)."""
-
-    score_threshold: float = DEFAULT_SCORE_THRESHOLD
-
-
-class DetectorEvalRunConfig(dg.Config):
-    """Evaluation range cap in metres on top of the class ranges (0 = class ranges only)."""
-
-    max_range: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -131,33 +91,18 @@ def model_prefix(model: str) -> str:
     return "" if model == "centerpoint" else model.replace("-", "_") + "_"
 
 
-def _model_metadata(record: dict[str, Any]) -> dict[str, Any]:
-    init = record["init"] or {}
-    meta = {"checkpoint": dg.MetadataValue.path(record["checkpoint"]), "sha256": record["sha256"],
-            "model": record.get("model", "centerpoint"), "init_sha256": init.get("sha256", ""),
-            "frames": record["num_frames"], "targets": record["targets"]["asset"], "targets_sha256": record["targets"]["sha256"],
-            "epochs": record["epochs"], "final_loss": float(record["final_loss"] or 0.0), "seconds": float(record["seconds"])}
-    if init:  # lineage: which checkpoint (of which asset and kind) this model started from
-        meta["init_checkpoint"] = dg.MetadataValue.path(init["checkpoint"])
-        meta["init_asset"] = init.get("asset", "") + (f"[{init['partition']}]" if init.get("partition") else "")
-        meta["init_model"] = init.get("model", "")
-    return meta
-
-
-def _round_name(base: str, r: int) -> str:
-    return base if r == 1 else f"{base}_round_{r}"
-
-
 def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int = 1,
                          self_training_budget: str | None = None, *, model: str = "centerpoint",
-                         lidar: TrainingGraph | None = None) -> TrainingGraph:
+                         lidar: TrainingGraph | None = None, recipes: Recipes = Recipes()) -> TrainingGraph:
     """The training assets of one model kind for these label budgets ("5pct", ...) and self-training rounds.
 
     CenterPoint's graph owns training_split and the contract names. Another kind's graph
     (`model="bevfusion"` or `"bevfusion-c"`) needs the CenterPoint graph as `lidar`: its assets are
     siblings with prefixed names (`model_prefix`), read `lidar`'s training_split, and BEVFusion's
     pre-training starts from `lidar`'s pretrained_detector (the LiDAR branch); BEVFusion-C's from
-    random weights. Its budgets must be among `lidar`'s (the split labels those).
+    random weights. Its budgets must be among `lidar`'s (the split labels those). `recipes` adds the
+    study's variants at the self-training budget (assets/training_recipes.py: longer schedules, and for
+    CenterPoint the copy-paste grid), run by `recipe_variants_job` after the fine-tuning.
     """
     if not budgets:
         raise ValueError("at least one label budget is needed")
@@ -179,10 +124,17 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
 
     def train(asset: str, partition: str | None, config: ModelRunConfig, paste_default: bool, targets: str,
               frames: Any, init: dict | None, sensor_logs: SensorLogStore, label_store: LabelStoreRoot,
-              detector_training: DetectorTraining) -> dict:
-        return train_stage(asset, partition, detector_training.config(**config.overrides(paste_default and paste_ok)),
-                           log_dir=sensor_logs.directory, label_root=label_store.path, targets=targets, frames=frames, init=init,
-                           device=detector_training.device, nproc=detector_training.nproc, model=model,
+              detector_training: DetectorTraining, *, schedule: int = 1, paste: bool | None = None) -> dict:
+        """One model run: the shared settings, the stage's schedule (times `schedule`), copy-paste as the
+        stage's default or as `paste` fixes it (never for a camera model)."""
+        overrides = config.overrides(paste_default and paste_ok)
+        if paste is not None:
+            overrides["augment.copy_paste"] = paste and paste_ok
+        cfg = detector_training.config(**overrides)
+        if schedule > 1:
+            cfg = cfg.with_overrides(**{"optim.epochs": cfg.optim.epochs * schedule, "optim.min_steps": cfg.optim.min_steps * schedule})
+        return train_stage(asset, partition, cfg, log_dir=sensor_logs.directory, label_root=label_store.path, targets=targets,
+                           frames=frames, init=init, device=detector_training.device, nproc=detector_training.nproc, model=model,
                            camera=detector_training.camera(model))
 
     if not prefix:
@@ -204,7 +156,7 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
             split = TrainingSplit.from_dict(training_split)
             record = train("pretrained_detector", None, config, False, PSEUDO_LABELS, split.train_frames, None, sensor_logs,
                            label_store, detector_training)
-            return dg.Output(record, data_version=dg.DataVersion(record["sha256"]), metadata=_model_metadata(record))
+            return model_output(record)
 
         pretrained = pretrained_detector
         first_stage: tuple[dg.AssetsDefinition, ...] = (training_split, pretrained)
@@ -218,7 +170,7 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
             split = TrainingSplit.from_dict(training_split)
             record = train(n("pretrained_detector"), None, config, False, PSEUDO_LABELS, split.train_frames, lidar, sensor_logs,
                            label_store, detector_training)
-            return dg.Output(record, data_version=dg.DataVersion(record["sha256"]), metadata=_model_metadata(record))
+            return model_output(record)
 
         pretrained = fusion_pretrained
         first_stage = (pretrained,)
@@ -230,7 +182,7 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
             split = TrainingSplit.from_dict(training_split)
             record = train(n("pretrained_detector"), None, config, False, PSEUDO_LABELS, split.train_frames, None, sensor_logs,
                            label_store, detector_training)
-            return dg.Output(record, data_version=dg.DataVersion(record["sha256"]), metadata=_model_metadata(record))
+            return model_output(record)
 
         camera_pretrained.__doc__ = f"{model} from random weights, trained on the pseudo-labels of every train frame."
         pretrained = camera_pretrained
@@ -243,7 +195,7 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
                      *resources: Any) -> dg.Output:
         budget = context.partition_key
         record = train(name, budget, config, True, GROUND_TRUTH, TrainingSplit.from_dict(split_doc).labelled[budget], init, *resources)
-        return dg.Output({budget: record}, data_version=dg.DataVersion(record["sha256"]), metadata=_model_metadata(record))
+        return model_output(record, {budget: record})
 
     @dg.asset(name=n("finetuned_detector"), ins={"training_split": dg.AssetIn(), "pretrained": dg.AssetIn(key=n("pretrained_detector"))},
               **budget_asset)
@@ -264,14 +216,18 @@ def build_training_graph(budgets: tuple[str, ...] = DEFAULT_BUDGETS, rounds: int
                        f"(copy-paste {'on' if paste_ok else 'off'}), same schedule.")
     graph.assets = [*first_stage, finetuned, scratch]
     graph.stages = [Stage(n("training_job"), first_stage, "none"), Stage(n("finetune_job"), (finetuned, scratch), "budgets")]
+    variants, variant_models = recipe_assets(recipes, st_budget, prefix, train)
+    if variants:
+        graph.assets += variants
+        graph.stages.append(Stage(n("recipe_variants_job"), tuple(variants), "none"))
     teacher: tuple[str, bool] = (n("finetuned_detector"), True)
     for r in range(1, rounds + 1):
-        preds, labels, round_model = _self_training_round(r, teacher, st_budget, prefix)
+        preds, labels, round_model = self_training_round(r, teacher, st_budget, prefix)
         graph.assets += [preds, labels, round_model]
-        graph.stages += [Stage(n(_round_name("self_training_labels_job", r)), (preds, labels), "frames"),
-                         Stage(n(_round_name("self_train_job", r)), (round_model,), "none")]
+        graph.stages += [Stage(n(round_name("self_training_labels_job", r)), (preds, labels), "frames"),
+                         Stage(n(round_name("self_train_job", r)), (round_model,), "none")]
         teacher = (round_model.key.path[-1], False)
-    evaluation = _detector_eval(budgets, st_budget, rounds, prefix)
+    evaluation = _detector_eval(budgets, st_budget, rounds, prefix, variant_models)
     graph.assets.append(evaluation)
     graph.stages.append(Stage(n("detector_eval_job"), (evaluation,), "none"))
     for stage in graph.stages:
@@ -290,99 +246,47 @@ _JOB_DESCRIPTIONS = {
     "finetune_job": "finetuned_detector and scratch_detector of one label budget (one run per budget).",
     "self_training_labels_job": "The teacher's detections and the self-training labels of every frame, in one run.",
     "self_train_job": "A self-trained detector on ground truth + self-training labels.",
+    "recipe_variants_job": "The study's recipe variants at the self-training budget: longer fine-tuning schedules, copy-paste 2 x 2.",
     "detector_eval_job": "Every model on the validation frames: the label-efficiency table.",
 }
 
 
-def _self_training_round(r: int, teacher: tuple[str, bool], budget: str, prefix: str = "") -> tuple[dg.AssetsDefinition, ...]:
-    """detector_predictions, self_training_labels, self_trained_detector of round r (suffixed from round 2; names prefixed
-    for a camera model's graph)."""
-    preds_name, labels_name = prefix + _round_name("detector_predictions", r), prefix + _round_name("self_training_labels", r)
-    model_name = prefix + _round_name("self_trained_detector", r)
-    pretrained_name = prefix + "pretrained_detector"
-    teacher_name, teacher_partitioned = teacher
-    mapping = dg.SpecificPartitionsPartitionMapping([budget]) if teacher_partitioned else None
-
-    @dg.asset(name=preds_name, partitions_def=FRAMES, code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS, backfill_policy=FRAME_BACKFILL,
-              ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "training_split": dg.AssetIn(),
-                   "teacher": dg.AssetIn(key=teacher_name, partition_mapping=mapping)})
-    def predictions(context: dg.AssetExecutionContext, scene_manifest: dict, training_split: dict, teacher: dict,
-                    sensor_logs: SensorLogStore, label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dict[str, pa.Table]:
-        split = TrainingSplit.from_dict(training_split)
-        record = teacher[budget] if teacher_partitioned else teacher
-        keys = {FrameRef(scene, i): key for scene, frames in frames_by_scene(context, scene_manifest).items() for key, i in frames}
-        wanted = [ref for ref in keys if split.role(ref, budget) == "unlabelled"]
-        tables = teacher_predictions(record, wanted, log_dir=sensor_logs.directory, label_root=label_store.path,
-                                     device=detector_training.device)
-        context.add_output_metadata({"teacher": teacher_name, "teacher_sha256": record["sha256"], "frames": len(tables),
-                                     "boxes": sum(t.num_rows for t in tables.values()), "skipped_labelled_or_val": len(keys) - len(wanted)})
-        return {keys[ref]: t for ref, t in tables.items()}
-
-    predictions.__doc__ = f"Round {r}: {teacher_name}'s detections on every train frame the {budget} budget leaves unlabelled."
-
-    @dg.asset(name=labels_name, partitions_def=FRAMES, code_version="1", group_name=GROUP, backfill_policy=FRAME_BACKFILL,
-              ins={"scene_manifest": dg.AssetIn(partition_mapping=SCENE_OF_FRAME), "training_split": dg.AssetIn(),
-                   "predictions": dg.AssetIn(key=preds_name), "pseudo": dg.AssetIn(key=PSEUDO_LABELS),
-                   "gt": dg.AssetIn(key=GROUND_TRUTH)})
-    def labels(context: dg.AssetExecutionContext, config: SelfTrainingRunConfig, scene_manifest: dict, training_split: dict,
-               predictions: dict, pseudo: dict, gt: dict) -> dict[str, pa.Table]:
-        split = TrainingSplit.from_dict(training_split)
-        out: dict[str, pa.Table] = {}
-        for scene, frames in frames_by_scene(context, scene_manifest).items():
-            for key, i in frames:
-                ref = FrameRef(scene, i)
-                table = self_training_frame(split.role(ref, budget), predictions.get(key), pseudo.get(key), gt.get(key),
-                                            where=f"{labels_name} {ref}", score_threshold=config.score_threshold)
-                if table is not None:
-                    out[key] = table
-        context.add_output_metadata({"frames": len(out), "boxes": sum(t.num_rows for t in out.values()),
-                                     "score_threshold": config.score_threshold})
-        return out
-
-    labels.__doc__ = (f"Round {r}: ground truth on the {budget} budget's frames; elsewhere in train, detections scoring at "
-                      "least the threshold plus the pseudo-labels no detection of the same class covers.")
-
-    @dg.asset(name=model_name, ins={"training_split": dg.AssetIn(), "pretrained_detector": dg.AssetIn(key=pretrained_name)},
-              deps=[dg.AssetDep(labels_name, partition_mapping=ALL)], code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
-    def model(context: dg.AssetExecutionContext, config: ModelRunConfig, training_split: dict, pretrained_detector: dict,
-              sensor_logs: SensorLogStore, label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dg.Output:
-        split = TrainingSplit.from_dict(training_split)
-        kind = pretrained_detector.get("model", "centerpoint")
-        record = train_stage(model_name, None, detector_training.config(**config.overrides(False)), log_dir=sensor_logs.directory,
-                             label_root=label_store.path, targets=labels_name, frames=split.train_frames,
-                             init=pretrained_detector, device=detector_training.device, nproc=detector_training.nproc,
-                             model=kind, camera=detector_training.camera(kind))
-        return dg.Output(record, data_version=dg.DataVersion(record["sha256"]), metadata=_model_metadata(record))
-
-    model.__doc__ = f"Round {r}: initialised from {pretrained_name}, trained on {labels_name} of every train frame."
-    return predictions, labels, model
-
-
-def _detector_eval(budgets: tuple[str, ...], st_budget: str, rounds: int, prefix: str = "") -> dg.AssetsDefinition:
-    round_names = [prefix + _round_name("self_trained_detector", r) for r in range(1, rounds + 1)]
+def _detector_eval(budgets: tuple[str, ...], st_budget: str, rounds: int, prefix: str = "",
+                   variants: Sequence[RecipeModel] = ()) -> dg.AssetsDefinition:
+    round_names = [prefix + round_name("self_trained_detector", r) for r in range(1, rounds + 1)]
     pre, fine, scr = prefix + "pretrained_detector", prefix + "finetuned_detector", prefix + "scratch_detector"
 
-    # code version 2: a row names its asset in `asset` and its kind in `model` (absent: CenterPoint)
+    # code version 3: rows carry the recipe (schedule, copy_paste_pretrain, copy_paste_finetune) and the TP errors
     @dg.asset(name=prefix + "detector_eval",
               ins={"training_split": dg.AssetIn(), "pretrained_detector": dg.AssetIn(key=pre),
                    "finetuned_detector": dg.AssetIn(key=fine, partition_mapping=ALL),
                    "scratch_detector": dg.AssetIn(key=scr, partition_mapping=ALL)},
-              deps=round_names, code_version="2", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
+              deps=round_names + [v.asset for v in variants], code_version="3", group_name=GROUP, pool=GPU_POOL,
+              op_tags=GPU_OP_TAGS)
     def detector_eval(context: dg.AssetExecutionContext, config: DetectorEvalRunConfig, training_split: dict,
                       pretrained_detector: dict, finetuned_detector: dict, scratch_detector: dict, sensor_logs: SensorLogStore,
                       label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dict:
-        """Every model on the validation frames (nuScenes metrics): mAP vs label budget, scratch vs pre-trained vs self-trained."""
+        """Every model on the validation frames (nuScenes metrics): mAP vs label budget, scratch vs pre-trained vs
+        self-trained, and the recipe variants."""
         split = TrainingSplit.from_dict(training_split)
+        stored = label_store.store.read  # unpartitioned records of the rounds and variants
+        pasted = report.copy_paste_of(pretrained_detector)
         models = []
         for b in budgets:
-            models.append((f"{scr}[{b}]", budget_pct(b), "scratch", 0, scratch_detector[b]))
-            models.append((f"{fine}[{b}]", budget_pct(b), "pseudo_pretrained", 0, finetuned_detector[b]))
-        for r, name in enumerate(round_names, start=1):  # unpartitioned records, read from the label store
-            models.append((name, budget_pct(st_budget), "pseudo_pretrained", r, label_store.store.read(name)))
+            models.append(report.EvalModel(f"{scr}[{b}]", budget_pct(b), "scratch", 0, scratch_detector[b]))
+            models.append(report.EvalModel(f"{fine}[{b}]", budget_pct(b), "pseudo_pretrained", 0, finetuned_detector[b],
+                                           copy_paste_pretrain=pasted))
+        for r, name in enumerate(round_names, start=1):
+            models.append(report.EvalModel(name, budget_pct(st_budget), "pseudo_pretrained", r, stored(name), copy_paste_pretrain=pasted))
+        for v in variants:
+            init = pretrained_detector if v.pretrained == pre else stored(v.pretrained)
+            models.append(report.EvalModel(v.asset, budget_pct(st_budget), "pseudo_pretrained", 0, stored(v.asset), schedule=v.schedule,
+                                           copy_paste_pretrain=report.copy_paste_of(init), variant=v.variant))
         common = {"log_dir": sensor_logs.directory, "label_root": label_store.path, "max_range": config.max_range or None,
                   "device": detector_training.device}
         rows = evaluation_rows(models, split, **common)
-        zero_shot = evaluation_rows([(pre, 0.0, "pseudo_pretrained", 0, pretrained_detector)], split, **common)[0]
+        zero = report.EvalModel(pre, 0.0, "pseudo_pretrained", 0, pretrained_detector, copy_paste_pretrain=pasted)
+        zero_shot = evaluation_rows([zero], split, **common)[0]
         png = report.label_efficiency_png(rows)
         context.add_output_metadata({
             "table": dg.MetadataValue.md(report.markdown_table(rows + [zero_shot])),

@@ -25,6 +25,7 @@ TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err"
 TP_METRIC_LABELS: dict[str, str] = {
     "trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE",
 }
+TP_ERROR_NAMES: tuple[str, ...] = tuple(TP_METRIC_LABELS[m] for m in TP_METRICS)  # mATE, mASE, mAOE, mAVE, mAAE
 
 NUSCENES_CLASS_RANGE_M: dict[str, float] = {
     "car": 50.0, "truck": 50.0, "bus": 50.0, "trailer": 50.0, "construction_vehicle": 50.0,

@@ -21,7 +21,7 @@ from cm3d_pipeline.training.config import TrainingConfig
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef
 from cm3d_pipeline.training.predict import load_detector, predict_frames
-from cm3d_pipeline.training.report import eval_row, evaluate_checkpoint
+from cm3d_pipeline.training.report import EvalModel, eval_row, evaluate_checkpoint
 from cm3d_pipeline.training.runs import train_model
 from cm3d_pipeline.training.self_training import merge_self_training_labels
 from cm3d_pipeline.training.split import SplitConfig, TrainingSplit, make_split
@@ -96,15 +96,14 @@ def self_training_frame(role: str, predictions: pa.Table | None, pseudo: pa.Tabl
     return merge_self_training_labels(predictions, pseudo, score_threshold=score_threshold)
 
 
-def evaluation_rows(models: Sequence[tuple[str, float, str, int, Mapping[str, Any]]], split: TrainingSplit, *,
-                    log_dir: str | Path, label_root: str | Path, max_range: float | None = None,
-                    device: str = "cpu") -> list[dict[str, Any]]:
-    """Evaluate (name, budget %, init, round, record) models on the split's val frames."""
+def evaluation_rows(models: Sequence[EvalModel], split: TrainingSplit, *, log_dir: str | Path, label_root: str | Path,
+                    max_range: float | None = None, device: str = "cpu") -> list[dict[str, Any]]:
+    """Evaluate models on the split's val frames: one table row each (report.eval_row)."""
     rows = []
-    for name, budget, init, round_, record in models:
-        report = evaluate_checkpoint(record["checkpoint"], str(log_dir), str(label_root), list(split.val_frames),
+    for model in models:
+        report = evaluate_checkpoint(model.record["checkpoint"], str(log_dir), str(label_root), list(split.val_frames),
                                      max_range=max_range, device=device)
-        rows.append(eval_row(name, budget, init, round_, report, record["sha256"], record.get("model", "centerpoint")))
-        logger.info("%s: val mAP %.3f NDS %.3f", name, rows[-1]["mAP"], rows[-1]["NDS"])
+        rows.append(eval_row(model, report))
+        logger.info("%s: val mAP %.3f NDS %.3f", model.asset, rows[-1]["mAP"], rows[-1]["NDS"])
     return rows
 

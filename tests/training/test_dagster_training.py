@@ -13,6 +13,7 @@ import dagster as dg
 import pytest
 
 from assets.training import CHAIN_TAG, build_training_graph, training_chain_sensor
+from assets.training_recipes import Recipes
 from cm3d_pipeline.orchestration import definitions as d
 from tests.dagster_internals import StaleStatus, stale_status
 from cm3d_pipeline.labelstore import LabelStore
@@ -194,3 +195,29 @@ def test_camera_model_graphs_are_siblings_on_the_centerpoint_split() -> None:
         build_training_graph(BUDGETS, model="bevfusion")
     with pytest.raises(ValueError, match="not among the centerpoint graph"):
         build_training_graph(("5pct",), model="bevfusion-c", lidar=lidar)
+
+
+def test_recipe_variants_are_assets_of_the_self_training_budget_in_their_own_stage() -> None:
+    """Schedules and the copy-paste grid add unpartitioned assets, run after fine-tuning and read by detector_eval."""
+    graph = build_training_graph(BUDGETS, rounds=1, recipes=Recipes((1, 2, 4), copy_paste_grid=True))
+    stage = next(s for s in graph.stages if s.job_name == "recipe_variants_job")
+    names = {a.key.path[-1] for a in stage.assets}
+    assert names == {"finetuned_detector_2x", "finetuned_detector_4x", "pasted_pretrained_detector", "finetuned_detector_paste_off",
+                     "pasted_finetuned_detector", "pasted_finetuned_detector_paste_off"}
+    jobs = [s.job_name for s in graph.stages]
+    assert jobs.index("finetune_job") < jobs.index("recipe_variants_job") < jobs.index("detector_eval_job")
+    assert all(a.partitions_def is None for a in stage.assets)
+    by_name = {a.key.path[-1]: a for a in graph.assets}
+    inputs = {k.path[-1] for k in by_name["pasted_finetuned_detector_paste_off"].keys_by_input_name.values()}
+    assert inputs == {"training_split", "pasted_pretrained_detector", "ground_truth_boxes"}
+    deps = {k.path[-1] for k in by_name["detector_eval"].dependency_keys}
+    assert names - {"pasted_pretrained_detector"} <= deps
+    assert build_training_graph(BUDGETS).stages[2].job_name != "recipe_variants_job"  # none by default
+    lidar = build_training_graph(BUDGETS)
+    fusion = build_training_graph(BUDGETS, model="bevfusion", lidar=lidar, recipes=Recipes((1, 3)))
+    assert "bevfusion_finetuned_detector_3x" in {a.key.path[-1] for a in fusion.assets}
+    with pytest.raises(ValueError, match="camera models train without copy-paste"):
+        build_training_graph(BUDGETS, model="bevfusion", lidar=lidar, recipes=Recipes(copy_paste_grid=True))
+    for bad in ((2, 3), (1, 1), (1, 2.5), ()):
+        with pytest.raises(ValueError, match="starting at 1"):
+            Recipes(bad)
