@@ -25,7 +25,6 @@ def self_training_round(r: int, teacher: tuple[str, bool], budget: str, prefix: 
     for a camera model's graph)."""
     preds_name, labels_name = prefix + round_name("detector_predictions", r), prefix + round_name("self_training_labels", r)
     model_name = prefix + round_name("self_trained_detector", r)
-    pretrained_name = prefix + "pretrained_detector"
     teacher_name, teacher_partitioned = teacher
     mapping = dg.SpecificPartitionsPartitionMapping([budget]) if teacher_partitioned else None
 
@@ -68,17 +67,19 @@ def self_training_round(r: int, teacher: tuple[str, bool], budget: str, prefix: 
     labels.__doc__ = (f"Round {r}: ground truth on the {budget} budget's frames; elsewhere in train, detections scoring at "
                       "least the threshold plus the pseudo-labels no detection of the same class covers.")
 
-    @dg.asset(name=model_name, ins={"training_split": dg.AssetIn(), "pretrained_detector": dg.AssetIn(key=pretrained_name)},
-              deps=[dg.AssetDep(labels_name, partition_mapping=ALL)], code_version="1", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
-    def model(context: dg.AssetExecutionContext, config: ModelRunConfig, training_split: dict, pretrained_detector: dict,
+    # code version 2: the student starts from its teacher (it started from pretrained_detector): bench/study_self_training.py
+    @dg.asset(name=model_name, ins={"training_split": dg.AssetIn(), "teacher": dg.AssetIn(key=teacher_name, partition_mapping=mapping)},
+              deps=[dg.AssetDep(labels_name, partition_mapping=ALL)], code_version="2", group_name=GROUP, pool=GPU_POOL, op_tags=GPU_OP_TAGS)
+    def model(context: dg.AssetExecutionContext, config: ModelRunConfig, training_split: dict, teacher: dict,
               sensor_logs: SensorLogStore, label_store: LabelStoreRoot, detector_training: DetectorTraining) -> dg.Output:
         split = TrainingSplit.from_dict(training_split)
-        kind = pretrained_detector.get("model", "centerpoint")
+        init = teacher[budget] if teacher_partitioned else teacher
+        kind = init.get("model", "centerpoint")
         record = train_stage(model_name, None, detector_training.config(**config.overrides(False)), log_dir=sensor_logs.directory,
                              label_root=label_store.path, targets=labels_name, frames=split.train_frames,
-                             init=pretrained_detector, device=detector_training.device, nproc=detector_training.nproc,
+                             init=init, device=detector_training.device, nproc=detector_training.nproc,
                              model=kind, camera=detector_training.camera(kind))
         return model_output(record)
 
-    model.__doc__ = f"Round {r}: initialised from {pretrained_name}, trained on {labels_name} of every train frame."
+    model.__doc__ = f"Round {r}: initialised from its teacher {teacher_name}, trained on {labels_name} of every train frame."
     return predictions, labels, model

@@ -1,11 +1,15 @@
 """The self-training rule: a teacher's confident detections merged with the frame's pseudo-labels.
 
 For a train frame without ground truth, the labels of the next round are
-1. every teacher detection with score >= `score_threshold` (the fine-tuned teacher has seen real
-   labels, so where it is confident it beats the zero-shot pseudo-labels), and
+1. every teacher detection with score >= `score_threshold` (0.5: the fine-tuned teacher has seen
+   real labels, so where it is confident it beats the zero-shot pseudo-labels), and
 2. every pseudo-label that no kept detection of the same class covers (BEV centre distance
    below the class's circle-NMS radius): objects the teacher missed keep their pseudo-label.
-A frame with ground truth (in the label budget) keeps its ground truth.
+A frame with ground truth (in the label budget) keeps its ground truth. The student starts from
+its teacher's weights (assets/self_training.py). Measured against the alternatives (student from
+the pre-trained model or from scratch, threshold 0.3, per-class thresholds fitted on the labelled
+frames, teacher detections alone, a last fine-tune on the budget) by bench/study_self_training.py;
+docs/training.md has the table.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import pyarrow.compute as pc
 
 from cm3d_pipeline.labeling.config import NMS_THRESHOLDS_M2
 
-DEFAULT_SCORE_THRESHOLD = 0.3
+DEFAULT_SCORE_THRESHOLD = 0.5  # 0.3 until 2026-12-24: bench/results/self_training_rules_ci_seed0.json
 
 
 def merge_self_training_labels(

@@ -93,7 +93,9 @@ def test_lineage_init_hashes_frames_and_teacher(world: dict) -> None:
     key = f"{idx:03d}"
     assert store.read("self_training_labels", scene, key).equals(store.read("ground_truth_boxes", scene, key))
     st = store.read("self_trained_detector")
-    assert st["init"]["sha256"] == pre["sha256"] and st["targets"]["asset"] == "self_training_labels"
+    # the student starts from its teacher, the fine-tuned model of the self-training budget
+    assert st["init"]["sha256"] == fine["20pct"]["sha256"] != pre["sha256"] and st["targets"]["asset"] == "self_training_labels"
+    assert st["init"]["asset"] == "finetuned_detector" and st["init"]["partition"] == "20pct"
 
 
 def test_changed_pseudo_labels_of_one_frame_mark_everything_below_stale(world: dict, tmp_path: Path) -> None:
@@ -124,10 +126,10 @@ def test_changed_pseudo_labels_of_one_frame_mark_everything_below_stale(world: d
     dg.materialize(assets, selection=[graph.stages[0].assets[1]], instance=instance, resources=res,
                    run_config={"ops": {"pretrained_detector": {"config": OPS["pretrained_detector"]}}})
     assert store.read("pretrained_detector")["sha256"] != old
-    for name, partition in (("finetuned_detector", "20pct"), ("finetuned_detector", "100pct"), ("self_trained_detector", None),
-                            ("detector_eval", None)):
+    for name, partition in (("finetuned_detector", "20pct"), ("finetuned_detector", "100pct"), ("detector_eval", None)):
         assert status(name, partition) == StaleStatus.STALE, name
     assert status("scratch_detector", "100pct") == StaleStatus.FRESH
+    assert status("self_trained_detector") == StaleStatus.FRESH  # it starts from its teacher: stale once the teacher re-trains
 
 
 def test_chain_sensor_requests_the_next_stage(world: dict) -> None:
