@@ -159,10 +159,10 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
     import dagster as dg
 
     from assets.training import build_training_graph
+    from assets.training_recipes import Recipes
     from cm3d_pipeline.labelstore import LabelStore
     from cm3d_pipeline.orchestration.local_runs import StageRunResult, run_scenes, run_training_chain
     from cm3d_pipeline.synth import SynthConfig, generate_scenes
-    from assets.training_recipes import Recipes
     from cm3d_pipeline.training.report import label_efficiency_png, schedule_vs_rounds_png
     from cm3d_pipeline.training.split import DEFAULT_BUDGETS_PCT, budget_name
     from resources.models import ORACLE_ERRORS, Detector2D, Segmenter
@@ -170,7 +170,7 @@ def run_label_efficiency(out_dir: str | Path, *, preset: str = "ci", budgets: li
 
     p = load_preset(preset)
     models = parse_models(",".join(models or ["centerpoint"]))
-    budgets = sorted(budgets or p.get("budgets_pct", DEFAULT_BUDGETS_PCT))
+    budgets = sorted(float(b) for b in budgets or p.get("budgets_pct", DEFAULT_BUDGETS_PCT))
     rounds = p.get("rounds", 1) if rounds is None else rounds
     schedules = list(schedules or p.get("schedules", [1]))
     grid = bool(p.get("copy_paste_grid", False) if copy_paste_grid is None else copy_paste_grid)
