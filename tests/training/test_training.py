@@ -68,7 +68,7 @@ def test_one_batch_overfit_recovers_the_boxes(train_root: Path) -> None:
     model = build_centerpoint(config, seed=0)
     opt = torch.optim.AdamW(model.parameters(), 3e-3, weight_decay=0.0)
     losses = []
-    for _ in range(80):
+    for _ in range(150):  # 80 left two small boxes 0.5-0.6 m off on one thread (the float order decides)
         model.train()
         terms = centerpoint_loss(model(batch.points, batch.batch_index, 1), batch.targets, config.loss)
         terms["loss"].backward()
