@@ -30,6 +30,8 @@ class DetectorTraining(dg.ConfigurableResource):
         camera_preset: camera branch preset of the camera models (bevfusion, bevfusion-c); empty: "tiny"
             with the tiny preset, else "nuscenes" (as `cm3d train`). Which model a stage trains is its
             asset's (`build_training_graph(model=...)`), not a setting here.
+        image_backbone_weights: a local state_dict file the camera models' image backbone starts
+            from (`camera.backbone_weights`, as `cm3d train --image-backbone-weights`); empty: random.
     """
 
     preset: str = "nuscenes"
@@ -37,6 +39,7 @@ class DetectorTraining(dg.ConfigurableResource):
     device: str = "cpu"
     nproc: int = 1
     camera_preset: str = ""
+    image_backbone_weights: str = ""
     _config: TrainingConfig | None = PrivateAttr(default=None)
 
     def setup_for_execution(self, context: dg.InitResourceContext) -> None:
@@ -60,7 +63,7 @@ class DetectorTraining(dg.ConfigurableResource):
         if model not in CAMERA_MODELS:
             return None
         name = self.camera_preset or ("tiny" if self.preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes")
-        return load_camera_preset(name)
+        return load_camera_preset(name).with_overrides(backbone_weights=self.image_backbone_weights)
 
     @classmethod
     def from_overrides(cls, preset: str = "nuscenes", overrides: dict[str, Any] | None = None, **fields: Any) -> "DetectorTraining":

@@ -12,6 +12,7 @@ import pytest
 
 from cm3d_pipeline.config_codec import to_plain
 from cm3d_pipeline.labeling.config import LabelingConfig, LabelingConfigError, ablation_configs
+from cm3d_pipeline.training.camera_config import load_camera_preset
 from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError, preset_names
 from resources.config_schema import dotted, overrides_class
 from resources.labeling import LabelingOverrides, LabelingSettings
@@ -38,6 +39,13 @@ def test_every_ablation_row_and_training_preset_builds_the_same_config_through_t
         overrides = {"optim.batch_size": 3, "data.task_groups": [["car"], ["pedestrian", "bicycle"]]}
         training = DetectorTraining.from_overrides(preset, overrides)
         assert training.base_config() == TrainingConfig.preset_config(preset).with_overrides(**overrides), preset
+
+
+def test_the_camera_models_read_the_camera_preset_and_image_backbone_weights() -> None:
+    training = DetectorTraining.from_overrides("tiny", camera_preset="nuscenes", image_backbone_weights="/weights/resnet18.pt")
+    assert training.camera("bevfusion") == load_camera_preset("nuscenes").with_overrides(backbone_weights="/weights/resnet18.pt")
+    assert training.camera("centerpoint") is None
+    assert DetectorTraining.from_overrides("tiny").camera("bevfusion-c") == load_camera_preset("tiny")
 
 
 def test_a_path_into_a_dict_field_keeps_its_other_entries() -> None:

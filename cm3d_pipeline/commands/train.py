@@ -48,6 +48,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-preset", choices=camera_preset_names(),
                         help="camera branch preset of bevfusion / bevfusion-c (default: tiny with --preset tiny, else "
                              "nuscenes); --set camera.FIELD=JSON overrides one of its fields")
+    parser.add_argument("--image-backbone-weights", metavar="STATE_DICT.pt",
+                        help="bevfusion / bevfusion-c: start the image backbone from this local state_dict file "
+                             "(camera.backbone_weights; default: random initialisation)")
     parser.add_argument("--config", metavar="CONFIG.json",
                         help="start from this full training config (a TrainingConfig dict, or a train.json) instead of --preset")
     parser.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
@@ -87,19 +90,24 @@ def training_config(args: argparse.Namespace) -> Any:
 
 def camera_config(args: argparse.Namespace, config: Any) -> Any:
     """The CameraConfig of a camera model (`--camera-preset`, default tiny for the tiny preset, else
-    nuscenes, plus `--set camera.FIELD=JSON`); None for CenterPoint.
+    nuscenes, plus `--set camera.FIELD=JSON` and `--image-backbone-weights`); None for CenterPoint.
 
     Raises:
-        TrainingConfigError: an option that does not fit the model (naming it), or a bad camera field.
+        TrainingConfigError: an option that does not fit the model (naming it), or a bad camera field;
+        CheckpointError: image backbone weights that are missing or do not fit (naming the file).
     """
     from cm3d_pipeline.training.camera_config import CAMERA_MODELS, camera_preset_names, load_camera_preset
     from cm3d_pipeline.training.config import TrainingConfigError
+    from cm3d_pipeline.training.fusion import check_image_backbone_weights
 
     camera_sets = {k[len(_CAMERA_PREFIX):]: v for k, v in parse_overrides(args.overrides).items() if k.startswith(_CAMERA_PREFIX)}
+    if args.image_backbone_weights is not None:
+        camera_sets["backbone_weights"] = args.image_backbone_weights
     if args.model not in CAMERA_MODELS:
-        if args.camera_preset is not None:
-            raise TrainingConfigError("--camera-preset", args.camera_preset,
-                                      f"only camera models read images (--model {' or '.join(CAMERA_MODELS)}), not {args.model}")
+        for option, value in (("--camera-preset", args.camera_preset), ("--image-backbone-weights", args.image_backbone_weights)):
+            if value is not None:
+                raise TrainingConfigError(option, value,
+                                          f"only camera models read images (--model {' or '.join(CAMERA_MODELS)}), not {args.model}")
         if camera_sets:
             raise TrainingConfigError(f"--set {_CAMERA_PREFIX}{next(iter(camera_sets))}", next(iter(camera_sets.values())),
                                       f"camera fields are for camera models (--model {' or '.join(CAMERA_MODELS)}), not {args.model}")
@@ -110,7 +118,9 @@ def camera_config(args: argparse.Namespace, config: Any) -> Any:
     if args.nproc > 1:
         raise TrainingConfigError("--nproc", args.nproc, f"a {args.model} model trains in one process")
     name = args.camera_preset or ("tiny" if config.preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes")
-    return load_camera_preset(name).with_overrides(**camera_sets)
+    camera = load_camera_preset(name).with_overrides(**camera_sets)
+    check_image_backbone_weights(camera)  # before any data is read
+    return camera
 
 
 def run_train(args: argparse.Namespace) -> int:

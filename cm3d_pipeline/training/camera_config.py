@@ -61,6 +61,11 @@ class CameraConfig:
             its test-time 0.48 is (0.79, 1.15) in these terms).
         augment_flip: training-time horizontal image flip with probability 0.5 per camera
             (folded into K, so the geometry stays exact).
+        backbone_weights: a local torch file holding a state_dict of the image backbone (what
+            `torch.save(backbone.state_dict(), path)` writes for these backbone sizes, e.g. converted
+            ImageNet weights), loaded when a training run starts, before `init`'s weights (which win
+            where they fit); "" = random initialisation. Prediction never reads it: the checkpoint
+            holds the trained weights.
     """
 
     preset: str = "nuscenes"
@@ -76,6 +81,7 @@ class CameraConfig:
     fuser_channels: int = 256
     augment_resize_range: tuple[float, float] = (0.79, 1.15)
     augment_flip: bool = True
+    backbone_weights: str = ""
 
     def __post_init__(self) -> None:
         h_w = self.image_size

@@ -30,7 +30,7 @@ from cm3d_pipeline.training.camera_config import CAMERA_MODELS, MODEL_KINDS, Cam
 from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.head import CenterHead, DetectorOutput
-from cm3d_pipeline.training.image_backbone import ImageFPN, ResNetBackbone
+from cm3d_pipeline.training.image_backbone import ImageFPN, ResNetBackbone, load_image_backbone_weights
 from cm3d_pipeline.training.model import CenterPoint, build_bev_decoder, build_centerpoint
 from cm3d_pipeline.training.pillars import PillarFeatureNet, Pillarizer, scatter_to_bev
 from cm3d_pipeline.training.view_transform import LSSViewTransform
@@ -213,6 +213,13 @@ def build_camera_branch(config: TrainingConfig, camera_config: CameraConfig) -> 
     view = LSSViewTransform(c.neck_channels, c.context_channels, c.bev_channels, c.depth_values_m, c.pool_grid(config.grid),
                             c.bev_downsample, momentum)
     return CameraBranch(backbone, neck, view, c.neck_stages)
+
+
+def check_image_backbone_weights(camera_config: CameraConfig) -> None:
+    """Raise CheckpointError (naming the file) unless `camera_config.backbone_weights` is empty or fits its backbone."""
+    if camera_config.backbone_weights:
+        backbone = ResNetBackbone(camera_config.backbone_channels, camera_config.backbone_blocks, 0.1)
+        load_image_backbone_weights(backbone, camera_config.backbone_weights)
 
 
 def build_bevfusion(config: TrainingConfig, camera_config: CameraConfig, *, seed: int | None = None) -> BEVFusion:

@@ -41,6 +41,7 @@ from cm3d_pipeline.training.dataset import EpochBatchSampler, TrainingDataset, c
 from cm3d_pipeline.training.distributed import ProcessInfo, process_info, sum_over_processes, sync_batchnorm
 from cm3d_pipeline.training.errors import CheckpointError, TrainingDataError
 from cm3d_pipeline.training.frames import FrameRef
+from cm3d_pipeline.training.image_backbone import load_image_backbone_weights
 from cm3d_pipeline.training.fusion import build_model, check_model_kind, forward_model
 from cm3d_pipeline.training.losses import LOSS_TERMS, centerpoint_loss
 from cm3d_pipeline.training.model import count_parameters
@@ -108,6 +109,9 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
     batch = _effective_batch(config.optim.batch_size, len(data.frames), proc.world_size)
 
     detector = build_model(model, config, camera, seed=config.optim.seed)
+    backbone_weights = resume.get("image_backbone_weights") if resume is not None else None
+    if resume is None and camera is not None and camera.backbone_weights:
+        backbone_weights = _load_backbone_weights(detector, camera.backbone_weights)
     init_report: InitReport | None = None
     if resume is None and init is not None:
         init_report = initialise_from(detector, init, config)
@@ -150,7 +154,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
         "world_size": proc.world_size, "batch_size": batch, "steps_per_epoch": steps_per_epoch, "epochs_planned": epochs,
         "targets": data.description, "targets_sha256": digest, "num_frames": len(data.frames), "frames": frames_json,
         "init": init_report_dict, "copy_paste_objects": len(database) if database is not None else None,
-        "resumed_at": resumes,
+        "resumed_at": resumes, "image_backbone_weights": backbone_weights,
     }
     if proc.is_main:
         logger.info("training %s %s%s on %d frames (%s), %d parameters, %d epochs of %d steps (batch %d), %s, %d process(es)",
@@ -174,6 +178,7 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict() if amp else None, "history": history, "frames": frames_json,
                 "targets_sha256": digest, "init": init_report_dict, "resumed_at": resumes,
+                "image_backbone_weights": backbone_weights,
             })
             _write_summary(out, summary, history, previous_seconds + time.perf_counter() - started, empty, ckpt_path)
     if proc.distributed:
@@ -182,6 +187,13 @@ def train_detector(config: TrainingConfig, data: TrainingSet, out_dir: str | Pat
     if proc.is_main:
         _write_summary(out, summary, history, seconds, empty, ckpt_path, final=True)
     return TrainResult(ckpt_path, out / SUMMARY_NAME, history, seconds, start_epoch)
+
+
+def _load_backbone_weights(detector: nn.Module, path: str) -> dict[str, str]:
+    """Fill a camera model's image backbone from `camera.backbone_weights`; what train.json records of the file."""
+    load_image_backbone_weights(detector.camera.backbone, path)
+    logger.info("image backbone initialised from %s", path)
+    return {"path": str(Path(path).resolve()), "sha256": file_sha256(path)}
 
 
 def _run_epoch(net: nn.Module, model: nn.Module, kind: str, dataset: TrainingDataset, optimizer: torch.optim.Optimizer,

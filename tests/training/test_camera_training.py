@@ -28,6 +28,7 @@ from cm3d_pipeline.training.dataset import TrainingDataset, collate
 from cm3d_pipeline.training.errors import CheckpointError, TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef, boxes_to_lidar
 from cm3d_pipeline.training.fusion import build_model, forward_model
+from cm3d_pipeline.training.image_backbone import ResNetBackbone
 from cm3d_pipeline.training.predict import load_detector, predict_frames
 from cm3d_pipeline.training.trainer import train_detector
 from cm3d_pipeline.training.training_set import build_training_set
@@ -319,7 +320,9 @@ def test_cli_refuses_bad_combinations_naming_the_option(train_root: Path, tmp_pa
     cases = [(["--model", "bevfusion", "--copy-paste", "on"], "--copy-paste"),
              (["--camera-preset", "tiny"], "--camera-preset"),
              (["--set", "camera.image_size=[64,176]"], "--set camera.image_size"),
-             (["--model", "bevfusion-c", "--nproc", "2"], "--nproc")]
+             (["--model", "bevfusion-c", "--nproc", "2"], "--nproc"),
+             (["--image-backbone-weights", str(tmp_path / "resnet.pt")], "--image-backbone-weights"),
+             (["--model", "bevfusion", "--image-backbone-weights", str(tmp_path / "resnet.pt")], str(tmp_path / "resnet.pt"))]
     for extra, option in cases:
         assert cli.main(_train_args(train_root, out, *extra)) == 2
         err = capsys.readouterr().err.strip()
@@ -330,6 +333,31 @@ def test_cli_refuses_bad_combinations_naming_the_option(train_root: Path, tmp_pa
     assert not out.exists()
     with pytest.raises(TrainingConfigError, match="camera.augment_resize_range"):
         load_camera_preset("tiny").with_overrides(augment_resize_range=[1.2, 0.8])
+
+
+def test_image_backbone_weights_start_the_backbone_and_are_recorded(train_root: Path, tmp_path: Path) -> None:
+    config = tiny(**SMALL)
+    data = build_training_set(train_root / "logs", train_root / "labels", "ground_truth_boxes", config, frames=FRAMES[:2])
+    camera = load_camera_preset("tiny")
+    torch.manual_seed(123)
+    weights = ResNetBackbone(camera.backbone_channels, camera.backbone_blocks, 0.1).state_dict()
+    path = tmp_path / "resnet.pt"
+    torch.save(weights, path)
+    result = train_detector(config, data, tmp_path / "run", model="bevfusion-c", camera=camera.with_overrides(backbone_weights=str(path)))
+    trained = read_checkpoint(result.checkpoint)["model"]
+    random = build_model("bevfusion-c", config, camera, seed=config.optim.seed).state_dict()
+    convs = [k for k, v in weights.items() if v.ndim == 4]
+    assert convs
+    for key in convs:  # one step of training moves a weight by about the lr; the random init is far off
+        moved = float((trained[f"camera.backbone.{key}"] - weights[key]).abs().max())
+        assert moved < 0.01 < float((random[f"camera.backbone.{key}"] - weights[key]).abs().max()), key
+    recorded = json.loads(result.summary.read_text())["image_backbone_weights"]
+    assert recorded == {"path": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    wrong = tmp_path / "wrong.pt"  # another backbone's sizes: refused before training, naming the file and key
+    torch.save(ResNetBackbone((8, 16), (1, 1), 0.1).state_dict(), wrong)
+    with pytest.raises(CheckpointError, match=r"wrong\.pt.*does not fit the image backbone"):
+        train_detector(config, data, tmp_path / "wrong", model="bevfusion-c", camera=camera.with_overrides(backbone_weights=str(wrong)))
+    assert not (tmp_path / "wrong" / "checkpoint.pt").exists()
 
 
 def test_cli_trains_and_predicts_a_camera_model(train_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
