@@ -302,7 +302,7 @@ def training_chain_sensor(graph: TrainingGraph) -> dg.SensorDefinition:
     """After each successful run of the chain (started by training_job), launch the next stage."""
     jobs = [graph.jobs[s.job_name] for s in graph.stages]
 
-    @dg.run_status_sensor(name="training_chain_sensor", run_status=dg.DagsterRunStatus.SUCCESS, monitored_jobs=jobs, request_jobs=jobs[1:],
+    @dg.run_status_sensor(name=graph.name("training_chain_sensor"), run_status=dg.DagsterRunStatus.SUCCESS, monitored_jobs=jobs, request_jobs=jobs[1:],
                           default_status=dg.DefaultSensorStatus.RUNNING)
     def training_chain(context: dg.RunStatusSensorContext):
         run = context.dagster_run

@@ -28,7 +28,7 @@ from cm3d_pipeline.atomic import atomic_write, atomic_write_json, atomic_write_t
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.evaluation.config import TP_ERROR_NAMES
 from cm3d_pipeline.orchestration.quiet import prepare_instance_home
-from cm3d_pipeline.training.camera_config import MODEL_KINDS
+from cm3d_pipeline.training.camera_config import MODEL_KINDS, model_kinds
 
 logger = logging.getLogger(__name__)
 
@@ -71,22 +71,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_models(text: str) -> list[str]:
-    """The `--models` list: known kinds, no repeats, CenterPoint among them (it owns the split and the
-    LiDAR checkpoint BEVFusion starts from), CenterPoint first.
+    """The `--models` list (training.camera_config.model_kinds: CenterPoint first).
 
     Raises:
         Cm3dError: naming `--models` and the bad entry.
     """
-    models = [m.strip() for m in text.split(",") if m.strip()]
-    unknown = [m for m in models if m not in MODEL_KINDS]
-    if unknown:
-        raise Cm3dError(f"--models: unknown model {unknown[0]!r}; available: {', '.join(MODEL_KINDS)}")
-    if len(set(models)) != len(models):
-        raise Cm3dError(f"--models: {text!r} names a model twice")
-    if "centerpoint" not in models:
-        raise Cm3dError(f"--models {text!r} must include centerpoint: its chain makes the split and the LiDAR "
-                        "checkpoint the camera models are compared on and start from")
-    return ["centerpoint"] + [m for m in models if m != "centerpoint"]
+    try:
+        return model_kinds(text)
+    except ValueError as exc:
+        raise Cm3dError(f"--models: {exc}") from None
 
 
 def parse_budgets(text: str) -> list[float]:

@@ -10,6 +10,10 @@ settings, and the roots `cm3d label` recorded); `cm3d demo` writes one so the co
 Schedules: `relabel_schedule` (on; cron $CM3D_RELABEL_CRON, default nightly 02:00, at most
 $CM3D_RELABEL_MAX_SCENES scenes per tick, default 20) and `training_schedule` (off until turned
 on; cron $CM3D_TRAINING_CRON, default Sundays 04:00).
+Training models: $CM3D_TRAINING_MODELS (comma-separated, default centerpoint; e.g.
+centerpoint,bevfusion,bevfusion-c adds each camera student's sibling graph: bevfusion_training_job
+and its bevfusion_training_chain_sensor; launch that job once training_split, and for BEVFusion
+pretrained_detector, are materialized).
 Executor of launched runs: $CM3D_EXECUTOR (build_executor; docs/deploy.md). The discovery and
 frames sensors tick every $CM3D_DISCOVERY_INTERVAL_S seconds (default 30).
 """
@@ -31,6 +35,7 @@ from assets.discovery import build_scene_frames_sensor, build_scene_log_sensor, 
 from assets.run_order import FRAMES_JOB, INGEST_JOB, ROLLUP_JOB, SUMMARY_JOB  # noqa: E402
 from assets.schedules import build_relabel_schedule, build_training_schedule  # noqa: E402
 from assets.training import TrainingGraph, build_training_graph, training_chain_sensor  # noqa: E402
+from cm3d_pipeline.training.camera_config import model_kinds  # noqa: E402
 from resources import DetectorTraining, LabelStoreIOManager, LabelStoreRoot, SensorLogStore  # noqa: E402
 from resources.labeling import LabelingSettings  # noqa: E402
 from resources.models import Detector2D, Segmenter  # noqa: E402
@@ -127,9 +132,27 @@ def build_executor(kind: str | None = None) -> dg.ExecutorDefinition:
     raise ValueError(f"${EXECUTOR_ENV}={kind!r}: choose multiprocess, in_process or k8s")
 
 
-def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, object] | None = None) -> dg.Definitions:
-    """The code location: labeling and training assets, their jobs, schedules, sensors and resources."""
+MODELS_ENV = "CM3D_TRAINING_MODELS"
+
+
+def camera_graphs(training: TrainingGraph, models: str) -> list[TrainingGraph]:
+    """The camera students' sibling graphs beside CenterPoint's `training` for a model list
+    ("centerpoint,bevfusion"), with the same budgets and rounds (raises ValueError naming the variable)."""
+    try:
+        kinds = model_kinds(models)
+    except ValueError as exc:
+        raise ValueError(f"${MODELS_ENV}: {exc}") from None
+    return [build_training_graph(training.budgets, rounds=training.rounds, self_training_budget=training.self_training_budget,
+                                 model=m, lidar=training) for m in kinds[1:]]
+
+
+def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, object] | None = None,
+                      models: str | None = None) -> dg.Definitions:
+    """The code location: labeling and training assets, their jobs, schedules, sensors and resources.
+
+    `models` (default $CM3D_TRAINING_MODELS, else "centerpoint") adds the camera students' graphs."""
     resources = resources or build_resources()
+    graphs = [training] + camera_graphs(training, models if models is not None else os.environ.get(MODELS_ENV, "centerpoint"))
     interval = int(os.environ.get("CM3D_DISCOVERY_INTERVAL_S", "30"))  # how often the sensors list logs / manifests
     schedules = [
         build_relabel_schedule(frames_job, FRAME_ASSETS, resources, cron=os.environ.get("CM3D_RELABEL_CRON", "0 2 * * *"),
@@ -138,15 +161,15 @@ def build_definitions(training: TrainingGraph = TRAINING, resources: dict[str, o
         build_training_schedule(training.jobs["training_job"], cron=os.environ.get("CM3D_TRAINING_CRON", "0 4 * * 0")),
     ]
     return dg.Definitions(
-        assets=LABELING_ASSETS + training.assets,
-        jobs=[ingest_job, frames_job, rollup_job, summary_job, ablation_job, *training.jobs.values()],
+        assets=LABELING_ASSETS + [a for g in graphs for a in g.assets],
+        jobs=[ingest_job, frames_job, rollup_job, summary_job, ablation_job, *(j for g in graphs for j in g.jobs.values())],
         asset_checks=ASSET_CHECKS,
         schedules=schedules,
         sensors=[
             build_scene_log_sensor(ingest_job, minimum_interval_seconds=interval, incomplete_timeout_s=incomplete_timeout_s()),
             build_scene_frames_sensor(frames_job, minimum_interval_seconds=interval),
             build_scene_rollup_sensor(frames_job, rollup_job),
-            training_chain_sensor(training),
+            *(training_chain_sensor(g) for g in graphs),
         ],
         resources=resources,
         executor=build_executor(),

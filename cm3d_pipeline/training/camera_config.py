@@ -27,6 +27,26 @@ ModelKind = Literal["centerpoint", "bevfusion", "bevfusion-c"]
 MODEL_KINDS: tuple[str, ...] = ("centerpoint", "bevfusion", "bevfusion-c")
 CAMERA_MODELS: tuple[str, ...] = ("bevfusion", "bevfusion-c")
 
+
+def model_kinds(text: str) -> list[str]:
+    """A comma-separated list of model kinds, checked and ordered: known kinds, each once,
+    CenterPoint among them (its chain owns the split and the LiDAR checkpoint BEVFusion starts
+    from) and first.
+
+    Raises:
+        ValueError: what is wrong with the list (the caller names the option or variable).
+    """
+    models = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in models if m not in MODEL_KINDS]
+    if unknown:
+        raise ValueError(f"unknown model {unknown[0]!r}; available: {', '.join(MODEL_KINDS)}")
+    if len(set(models)) != len(models):
+        raise ValueError(f"{text!r} names a model twice")
+    if "centerpoint" not in models:
+        raise ValueError(f"{text!r} must include centerpoint: its chain makes the split and the LiDAR "
+                         "checkpoint the camera models are compared on and start from")
+    return ["centerpoint"] + [m for m in models if m != "centerpoint"]
+
 _require = TrainingConfigError.require
 _PRESET_FOLDER = "camera_presets"
 STEM_STRIDE = 4  # the ResNet stem: a stride-2 7x7 conv and a stride-2 max-pool

@@ -54,6 +54,22 @@ def test_definitions_load() -> None:
             "detector_eval_job"} <= {j.name for j in repo.get_all_jobs()}
 
 
+def test_the_code_location_adds_the_camera_students_named_in_cm3d_training_models(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(d.MODELS_ENV, "bevfusion-c, centerpoint,bevfusion")
+    repo = d.code_location().get_repository_def()
+    graph = repo.asset_graph
+    keys = {k.to_user_string() for k in graph.get_all_asset_keys()}
+    assert {"bevfusion_pretrained_detector", "bevfusion_finetuned_detector", "bevfusion_c_detector_eval", "pretrained_detector"} <= keys
+    # lineage: BEVFusion's pre-training starts from CenterPoint's, both camera graphs read its split
+    assert dg.AssetKey("pretrained_detector") in graph.get(dg.AssetKey("bevfusion_pretrained_detector")).parent_keys
+    assert dg.AssetKey("training_split") in graph.get(dg.AssetKey("bevfusion_c_pretrained_detector")).parent_keys
+    assert {"training_chain_sensor", "bevfusion_training_chain_sensor", "bevfusion_c_training_chain_sensor"} <= {s.name for s in repo.sensor_defs}
+    assert {"training_job", "bevfusion_training_job", "bevfusion_c_detector_eval_job"} <= {j.name for j in repo.get_all_jobs()}
+    monkeypatch.setenv(d.MODELS_ENV, "bevfusion")
+    with pytest.raises(ValueError, match=r"\$CM3D_TRAINING_MODELS: 'bevfusion' must include centerpoint"):
+        d.code_location()
+
+
 @pytest.mark.slow
 def test_run_scenes_stores_one_file_per_frame(labelled: dict) -> None:
     instance, labels, results = labelled["instance"], labelled["labels"], labelled["results"]
