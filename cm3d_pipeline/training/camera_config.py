@@ -81,6 +81,9 @@ class CameraConfig:
             its test-time 0.48 is (0.79, 1.15) in these terms).
         augment_flip: training-time horizontal image flip with probability 0.5 per camera
             (folded into K, so the geometry stays exact).
+        augment_rotate_deg: training-time in-plane rotation of each camera's augmented image about
+            its centre by an angle drawn uniformly in this range, degrees (BEVFusion's
+            augment2d.rotate [-5.4, 5.4]; (0, 0) = off), folded into K like the others.
         backbone_weights: a local torch file holding a state_dict of the image backbone (what
             `torch.save(backbone.state_dict(), path)` writes for these backbone sizes, e.g. converted
             ImageNet weights), loaded when a training run starts, before `init`'s weights (which win
@@ -101,6 +104,7 @@ class CameraConfig:
     fuser_channels: int = 256
     augment_resize_range: tuple[float, float] = (0.79, 1.15)
     augment_flip: bool = True
+    augment_rotate_deg: tuple[float, float] = (-5.4, 5.4)
     backbone_weights: str = ""
 
     def __post_init__(self) -> None:
@@ -122,6 +126,9 @@ class CameraConfig:
         lo_hi = self.augment_resize_range
         _require(len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1], "camera.augment_resize_range", lo_hi,
                  "must be (low, high) factors with 0 < low <= high")
+        rot = self.augment_rotate_deg
+        _require(len(rot) == 2 and -45.0 <= rot[0] <= rot[1] <= 45.0, "camera.augment_rotate_deg", rot,
+                 "must be (low, high) degrees with -45 <= low <= high <= 45")
         for name in ("neck_channels", "context_channels", "bev_channels", "fuser_channels", "bev_downsample"):
             _require(getattr(self, name) >= 1, f"camera.{name}", getattr(self, name), "must be >= 1")
 

@@ -7,10 +7,11 @@ same camera in every frame of a scene):
   (BEVFusion's test-time resize), then cropped to `image_size`: the bottom rows are kept (the
   sky goes), the columns centred. Training adds, per camera, a second resize by a factor drawn
   in `CameraConfig.augment_resize_range`, a random horizontal crop offset and a horizontal
-  flip (`augment_flip`). Areas outside the resized image are black. The result is normalised
+  flip (`augment_flip`), then an in-plane rotation about the window's centre
+  (`augment_rotate_deg`; window and rotation are then one bilinear warp). Areas outside the resized image are black. The result is normalised
   with the ImageNet mean and std of RGB channels (`IMAGENET_MEAN_RGB`, `IMAGENET_STD_RGB`:
   (x / 255 - mean) / std), the statistics image backbones are usually pre-trained with.
-- **Intrinsics.** Resize, crop and flip are one 3x3 matrix A on pixel coordinates (pixel centres
+- **Intrinsics.** Resize, crop, flip and rotation are one 3x3 matrix A on pixel coordinates (pixel centres
   at integers, as OpenCV and `view_transform.frustum_points` count them) and the network gets
   `fold_image_augmentation(K, A) = A @ K`, so the augmented image and its K agree exactly.
 - **Extrinsics.** T_lidar_from_camera = inv(T_global_from_ego_at_lidar @ T_ego_from_lidar) @
@@ -115,6 +116,15 @@ def crop_and_flip(offset_u: int, offset_v: int, flip: bool, width: int) -> NDArr
     return A
 
 
+def rotation_about_centre(angle_rad: float, image_size: tuple[int, int]) -> NDArray:
+    """(3, 3) the pixel map of a rotation by `angle_rad` about the centre of an (H, W) image
+    (pixel centres at integers, so the centre is ((W - 1) / 2, (H - 1) / 2))."""
+    H, W = image_size
+    cu, cv = (W - 1) / 2.0, (H - 1) / 2.0
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, cu - c * cu + s * cv], [s, c, cv - s * cu - c * cv], [0.0, 0.0, 1.0]])
+
+
 def fit_width_size(width: int, height: int, image_size: tuple[int, int]) -> tuple[int, int]:
     """(h0, W): an image scaled so its width is the network width, aspect ratio kept."""
     W = image_size[1]
@@ -135,13 +145,18 @@ def crop_offsets(resized: tuple[int, int], image_size: tuple[int, int], crop_fra
 
 
 def warp_crop(image: NDArray, size: tuple[int, int], offset_u: int, offset_v: int, flip: bool,
-              image_size: tuple[int, int]) -> NDArray:
+              image_size: tuple[int, int], rotation: NDArray | None = None) -> NDArray:
     """Resize `image` to (h, w) = `size`, take the `image_size` window at (offset_u, offset_v)
     (black outside the resized image), flip it horizontally when asked: what `crop_and_flip`
-    and `pixel_scale` describe."""
+    and `pixel_scale` describe. With a (3, 3) `rotation` (`rotation_about_centre`) the window and
+    the rotation are one bilinear warp of the resized image (so the window's corners show what lies
+    beyond it); without, the window is an exact slice."""
     h, w = size
     H, W = image_size
     resized = image if image.shape[:2] == (h, w) else cv2.resize(image, (w, h), interpolation=_interpolation(image.shape[:2], size))
+    if rotation is not None:
+        window = rotation @ crop_and_flip(offset_u, offset_v, flip, W)
+        return cv2.warpAffine(resized, window[:2], (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
     out = np.zeros((H, W) + image.shape[2:], dtype=image.dtype)
     u0, v0 = max(0, offset_u), max(0, offset_v)
     u1, v1 = min(w, offset_u + W), min(h, offset_v + H)
@@ -244,7 +259,7 @@ class CameraData:
         Args:
             ref: the keyframe.
             rng: draws the image augmentation (per camera, in camera order: resize factors, crop
-                fractions, flips, all drawn even where a switch is off or a camera is missing);
+                fractions, flips, rotations, all drawn even where a switch is off or a camera is missing);
                 None gives the test-time images (fit width, bottom rows, centred, no flip).
             bev_aug: (4, 4) the LiDAR-frame augmentation of the sample; None = identity.
         """
@@ -256,20 +271,25 @@ class CameraData:
             factors = rng.uniform(*c.augment_resize_range, n)
             fractions = rng.random(n)
             flips = (rng.random(n) < 0.5) & c.augment_flip
+            angles = np.deg2rad(rng.uniform(*c.augment_rotate_deg, n))
         images = np.zeros((n, H, W, 3), np.uint8)
         image_aug = np.zeros((n, 3, 3))
         for i, image in enumerate(base.images):
             h0 = int(base.sizes[i, 0])
             if rng is None:
-                size, fraction, flip = (h0, W), None, False
+                size, fraction, flip, angle = (h0, W), None, False, 0.0
             else:
                 size = (max(1, int(round(h0 * factors[i]))), max(1, int(round(W * factors[i]))))
-                fraction, flip = float(fractions[i]), bool(flips[i])
+                fraction, flip, angle = float(fractions[i]), bool(flips[i]), float(angles[i])
             offset_u, offset_v = crop_offsets(size, (H, W), fraction)
-            # original -> fit-width image -> second resize -> window -> flip
-            image_aug[i] = crop_and_flip(offset_u, offset_v, flip, W) @ pixel_scale(size[1] / W, size[0] / h0) @ base.fit_width[i]
+            # original -> fit-width image -> second resize -> window -> flip -> rotation
+            rotation = rotation_about_centre(angle, (H, W)) if angle else None
+            window = crop_and_flip(offset_u, offset_v, flip, W)
+            if rotation is not None:
+                window = rotation @ window
+            image_aug[i] = window @ pixel_scale(size[1] / W, size[0] / h0) @ base.fit_width[i]
             if image is not None:
-                images[i] = warp_crop(image, size, offset_u, offset_v, flip, (H, W))
+                images[i] = warp_crop(image, size, offset_u, offset_v, flip, (H, W), rotation)
         K = fold_image_augmentation(torch.from_numpy(base.K), torch.from_numpy(image_aug))
         mask = torch.from_numpy(base.mask)
         pixels = normalise_images(images) * mask[:, None, None, None].to(torch.float32)

@@ -20,7 +20,8 @@ from cm3d_pipeline.synth.world import instance_of_track
 from cm3d_pipeline.training.augment import augment_frame, augment_frame_with_matrix
 from cm3d_pipeline.training.camera_config import CameraConfig, load_camera_preset
 from cm3d_pipeline.training.camera_data import (
-    CameraData, CameraFrame, collate_cameras, crop_and_flip, crop_offsets, pixel_scale, warp_crop,
+    IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, CameraData, CameraFrame, collate_cameras, crop_and_flip, crop_offsets, pixel_scale,
+    rotation_about_centre, warp_crop,
 )
 from cm3d_pipeline.training.checkpoint import initialise_from, read_checkpoint
 from cm3d_pipeline.training.config import AugmentConfig, TrainingConfig, TrainingConfigError
@@ -37,7 +38,7 @@ from tests.training._data import tiny
 # the world the geometry test augments: every BEV transform on, images resized, cropped and flipped
 BEV_AUG = {"augment.rotate_rad": 0.6, "augment.flip_x": True, "augment.flip_y": True, "augment.scale_range": [0.9, 1.1],
            "augment.translate_std_m": 0.5, "augment.copy_paste": False}
-IMAGE_AUG = {"image_size": [128, 320], "augment_resize_range": [0.8, 1.25], "augment_flip": True}
+IMAGE_AUG = {"image_size": [128, 320], "augment_resize_range": [0.8, 1.25], "augment_flip": True, "augment_rotate_deg": [-15.0, 15.0]}
 # the trained runs: a quarter of the tiny preset's area, 4 frames, batch 2, one epoch
 SMALL = {"grid.point_range_m": [-25.6, -25.6, -5.0, 25.6, 25.6, 3.0], "optim.batch_size": 2, "optim.epochs": 1,
          "augment.copy_paste": False}
@@ -103,6 +104,37 @@ def test_box_centres_land_on_their_instance_after_image_and_bev_augmentation(tra
                 wrong, _ = _centre_hits(reader, cameras, ref, config, seed, forget)
                 assert sum(wrong[k][1] for k in seen) <= 0.4 * len(seen), (forget, seed)
     assert flipped >= 3  # some images were flipped, some not
+
+
+def test_augmented_pixels_are_the_image_moved_by_its_pixel_map(train_root: Path) -> None:
+    """Resize, crop, flip and rotation as drawn: the network image equals the fit-width image warped by
+    image_aug (one bilinear warp), and not the same without the rotation, so K and pixels agree."""
+    config = tiny()
+    cameras = CameraData(FrameReader(train_root / "logs", config.data), load_camera_preset("tiny").with_overrides(**IMAGE_AUG))
+    ref = FrameRef("synth-0000", 1)
+    base = cameras.base_images(ref)
+    H, W = cameras.config.image_size
+    mean, std = np.array(IMAGENET_MEAN_RGB), np.array(IMAGENET_STD_RGB)
+    errors, unrotated_errors, angles = [], [], []
+    for seed in (0, 1):
+        frame = cameras.frame(ref, np.random.default_rng(seed))
+        pixels = (frame.images.numpy().transpose(0, 2, 3, 1) * std + mean) * 255.0
+        for i, image in enumerate(base.images):
+            to_network = frame.image_aug[i] @ np.linalg.inv(base.fit_width[i])
+            angle = float(np.arctan2(to_network[1, 0], to_network[1, 1]))
+            without = rotation_about_centre(-angle, (H, W)) @ to_network
+            inside = cv2.erode(cv2.warpAffine(np.ones(image.shape[:2], np.uint8), to_network[:2], (W, H)), np.ones((5, 5), np.uint8)) > 0
+            for A, out in ((to_network, errors), (without, unrotated_errors)):
+                expected = cv2.warpAffine(image.astype(np.float64), A[:2], (W, H), flags=cv2.INTER_LINEAR)
+                out.append(float(np.abs(pixels[i] - expected)[inside].mean()))
+            angles.append(abs(np.rad2deg(angle)))
+    assert max(angles) > 5.0 and max(angles) <= 15.0 + 1e-6
+    big = [k for k, a in enumerate(angles) if a > 5.0]
+    assert max(errors) < 3.0, errors  # two interpolations (resize, then warp) against one
+    assert min(unrotated_errors[k] for k in big) > 2.0 * max(errors[k] for k in big), (errors, unrotated_errors)
+    # the rotation is about the window's centre: that pixel stays put
+    R = rotation_about_centre(0.3, (H, W))
+    assert np.allclose(R @ [(W - 1) / 2, (H - 1) / 2, 1.0], [(W - 1) / 2, (H - 1) / 2, 1.0])
 
 
 def test_pixel_maps_match_what_the_image_operations_do() -> None:
