@@ -8,12 +8,13 @@ same camera in every frame of a scene):
   sky goes), the columns centred. Training adds, per camera, a second resize by a factor drawn
   in `CameraConfig.augment_resize_range`, a random horizontal crop offset and a horizontal
   flip (`augment_flip`), then an in-plane rotation about the window's centre
-  (`augment_rotate_deg`; window and rotation are then one bilinear warp). Areas outside the resized image are black. The result is normalised
-  with the ImageNet mean and std of RGB channels (`IMAGENET_MEAN_RGB`, `IMAGENET_STD_RGB`:
-  (x / 255 - mean) / std), the statistics image backbones are usually pre-trained with.
-- **Intrinsics.** Resize, crop, flip and rotation are one 3x3 matrix A on pixel coordinates (pixel centres
-  at integers, as OpenCV and `view_transform.frustum_points` count them) and the network gets
-  `fold_image_augmentation(K, A) = A @ K`, so the augmented image and its K agree exactly.
+  (`augment_rotate_deg`; window and rotation are then one bilinear warp). Areas outside the
+  resized image are black. The result is normalised with the ImageNet mean and std of RGB
+  channels (`IMAGENET_MEAN_RGB`, `IMAGENET_STD_RGB`: (x / 255 - mean) / std), the statistics
+  image backbones are usually pre-trained with.
+- **Intrinsics.** Resize, crop, flip and rotation are one 3x3 matrix A on pixel coordinates
+  (pixel centres at integers, as OpenCV and `view_transform.frustum_points` count them) and the
+  network gets `fold_image_augmentation(K, A) = A @ K`, so the augmented image and its K agree exactly.
 - **Extrinsics.** T_lidar_from_camera = inv(T_global_from_ego_at_lidar @ T_ego_from_lidar) @
   T_global_from_ego_at_camera @ T_ego_from_camera: the ego moves between the LiDAR and the image
   timestamps, and the LiDAR pose is the keyframe sweep's, the frame the points are in.
