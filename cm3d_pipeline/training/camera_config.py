@@ -83,7 +83,8 @@ class CameraConfig:
             (folded into K, so the geometry stays exact).
         augment_rotate_deg: training-time in-plane rotation of each camera's augmented image about
             its centre by an angle drawn uniformly in this range, degrees (BEVFusion's
-            augment2d.rotate [-5.4, 5.4]; (0, 0) = off), folded into K like the others.
+            augment2d.rotate [-5.4, 5.4], the nuscenes preset's; (0, 0) = off, the default), folded
+            into K like the others.
         backbone_weights: a local torch file holding a state_dict of the image backbone (what
             `torch.save(backbone.state_dict(), path)` writes for these backbone sizes, e.g. converted
             ImageNet weights), loaded when a training run starts, before `init`'s weights (which win
@@ -104,7 +105,7 @@ class CameraConfig:
     fuser_channels: int = 256
     augment_resize_range: tuple[float, float] = (0.79, 1.15)
     augment_flip: bool = True
-    augment_rotate_deg: tuple[float, float] = (-5.4, 5.4)
+    augment_rotate_deg: tuple[float, float] = (0.0, 0.0)  # off: a checkpoint written before the field reads back as trained
     backbone_weights: str = ""
 
     def __post_init__(self) -> None:

@@ -363,7 +363,8 @@ def test_camera_presets_load_and_round_trip() -> None:
         assert preset.preset == name
         assert CameraConfig.from_dict(json.loads(preset.to_json())) == preset
     nuscenes = load_camera_preset("nuscenes")
-    assert nuscenes == CameraConfig()  # the file restates the defaults
+    # the file restates the defaults, and turns on BEVFusion's rotation (off by default for older checkpoints)
+    assert nuscenes == CameraConfig(augment_rotate_deg=(-5.4, 5.4))
     assert (nuscenes.image_size, nuscenes.feature_size, nuscenes.num_depth_bins) == ((256, 704), (32, 88), 118)
     assert (nuscenes.context_channels, nuscenes.bev_channels, nuscenes.fuser_channels) == (80, 80, 256)
     assert load_camera_preset("tiny").feature_size == (8, 22)
