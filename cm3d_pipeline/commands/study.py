@@ -320,9 +320,9 @@ def _budget_table(rows: list[dict[str, Any]], budgets: list[float], rounds: int)
 
 def _schedule_table(rows: list[dict[str, Any]], budget: float) -> list[str]:
     """Fine-tuned 1x..kx vs 1x + self-training rounds at one budget, with the NDS sub-metrics (the paper's appendix)."""
-    at = [r for r in rows if r["budget_pct"] == budget and r["init"] == "pseudo_pretrained" and r.get("variant") != "copy_paste"]
-    fine = sorted((r for r in at if r["round"] == 0), key=lambda r: r.get("schedule", 1))
-    rounds = sorted((r for r in at if r["round"] > 0), key=lambda r: r["round"])
+    from cm3d_pipeline.training.report import schedules_and_rounds
+
+    fine, rounds = schedules_and_rounds(rows, budget)
     if len(fine) + len(rounds) < 2:
         return []
     lines = ["", f"Longer fine-tuning vs self-training ({budget:g} % budget):", "",

@@ -149,13 +149,20 @@ def label_efficiency_png(rows: Sequence[dict[str, Any]], size: tuple[int, int] =
     return png.tobytes()
 
 
+def schedules_and_rounds(rows: Sequence[dict[str, Any]], budget: float) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """At one budget, the pre-trained model's fine-tunes by schedule multiple (1x, 2x, ...) and its
+    self-training rounds by round: the rows of "longer fine-tuning vs self-training"."""
+    at = [r for r in rows if r["budget_pct"] == budget and r["init"] == "pseudo_pretrained" and r.get("variant") != "copy_paste"]
+    fine = sorted((r for r in at if r["round"] == 0), key=lambda r: r.get("schedule", 1))
+    return fine, sorted((r for r in at if r["round"] > 0), key=lambda r: r["round"])
+
+
 def schedule_vs_rounds_png(rows: Sequence[dict[str, Any]], size: tuple[int, int] = (560, 300)) -> bytes:
     """PNG: val mAP as bars at the smallest budget: the fine-tune at 1x..kx its schedule, then 1x + self-training R1..Rn."""
     budget = min((r["budget_pct"] for r in rows if r["budget_pct"] > 0), default=0.0)
-    at = [r for r in rows if r["budget_pct"] == budget and r["init"] == "pseudo_pretrained" and r.get("variant") != "copy_paste"]
-    bars = [(f"{r.get('schedule', 1)}x", r["mAP"], (31, 119, 180)) for r in sorted((r for r in at if r["round"] == 0),
-                                                                                  key=lambda r: r.get("schedule", 1))]
-    bars += [(f"R{r['round']}", r["mAP"], (44, 160, 44)) for r in sorted((r for r in at if r["round"] > 0), key=lambda r: r["round"])]
+    fine, rounds = schedules_and_rounds(rows, budget)
+    bars = [(f"{r.get('schedule', 1)}x", r["mAP"], (31, 119, 180)) for r in fine]
+    bars += [(f"R{r['round']}", r["mAP"], (44, 160, 44)) for r in rounds]
     width, height = size
     left, bottom, top = 55, 45, 25
     img = np.full((height, width, 3), 255, np.uint8)
