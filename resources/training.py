@@ -11,7 +11,9 @@ from typing import Any
 import dagster as dg
 from pydantic import PrivateAttr
 
-from cm3d_pipeline.training.camera_config import CAMERA_MODELS, MODEL_KINDS, CameraConfig, camera_preset_names, load_camera_preset
+from cm3d_pipeline.training.camera_config import (
+    CAMERA_MODELS, MODEL_KINDS, CameraConfig, default_camera_preset, load_camera_preset,
+)
 from cm3d_pipeline.training.config import TrainingConfig, TrainingConfigError
 from resources.config_schema import dotted, from_dotted, overrides_class
 
@@ -62,7 +64,7 @@ class DetectorTraining(dg.ConfigurableResource):
             raise TrainingConfigError("model", model, f"unknown model kind; available: {', '.join(MODEL_KINDS)}")
         if model not in CAMERA_MODELS:
             return None
-        name = self.camera_preset or ("tiny" if self.preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes")
+        name = self.camera_preset or default_camera_preset(self.preset)
         return load_camera_preset(name).with_overrides(backbone_weights=self.image_backbone_weights)
 
     @classmethod

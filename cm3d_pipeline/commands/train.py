@@ -96,7 +96,7 @@ def camera_config(args: argparse.Namespace, config: Any) -> Any:
         TrainingConfigError: an option that does not fit the model (naming it), or a bad camera field;
         CheckpointError: image backbone weights that are missing or do not fit (naming the file).
     """
-    from cm3d_pipeline.training.camera_config import CAMERA_MODELS, camera_preset_names, load_camera_preset
+    from cm3d_pipeline.training.camera_config import CAMERA_MODELS, default_camera_preset, load_camera_preset
     from cm3d_pipeline.training.config import TrainingConfigError
     from cm3d_pipeline.training.fusion import check_image_backbone_weights
 
@@ -117,7 +117,7 @@ def camera_config(args: argparse.Namespace, config: Any) -> Any:
                                                         "objects have no pixels (use auto or off)")
     if args.nproc > 1:
         raise TrainingConfigError("--nproc", args.nproc, f"a {args.model} model trains in one process")
-    name = args.camera_preset or ("tiny" if config.preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes")
+    name = args.camera_preset or default_camera_preset(config.preset)
     camera = load_camera_preset(name).with_overrides(**camera_sets)
     check_image_backbone_weights(camera)  # before any data is read
     return camera

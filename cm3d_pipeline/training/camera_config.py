@@ -190,6 +190,11 @@ def camera_preset_names() -> list[str]:
     return config_codec.preset_names(_PRESET_FOLDER)
 
 
+def default_camera_preset(training_preset: str) -> str:
+    """The camera preset a camera model gets when none is named: "tiny" with the tiny training preset, else "nuscenes"."""
+    return "tiny" if training_preset == "tiny" and "tiny" in camera_preset_names() else "nuscenes"
+
+
 def load_camera_preset(name: str) -> CameraConfig:
     """The named camera preset: a JSON file of overrides of the CameraConfig defaults.
 
