@@ -18,7 +18,7 @@ from assets.partitions import SCENE_FRAMES, frame_asset, frame_partition_key
 from assets.provenance import stage_settings, versioned_output
 from cm3d_pipeline.boxes import empty_boxes
 from cm3d_pipeline.failures import FrameFailure
-from cm3d_pipeline.labeling.accumulate import accumulate_sweeps
+from cm3d_pipeline.labeling.accumulate import keyframe_points, sweeps_accumulated
 from cm3d_pipeline.labeling.bev import bev_boxes as make_bev_boxes
 from cm3d_pipeline.labeling.config import LabelingConfigError
 from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes, lidar_only_labels, load_calibration
@@ -42,17 +42,19 @@ def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, 
     """Accumulated sweeps per keyframe: (N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s."""
     cfg = labeling.config().sweeps
     out = FrameValues(context, "lidar_sweeps")
+    accumulated = 1
     for scene, frames in frames_by_scene(context, scene_manifest).items():
         with sensor_logs.open(scene) as log:
             for key, index in frames:
-                points = out.attempt(key, lambda: accumulate_sweeps(log.sweeps(index, cfg.effective_num_sweeps, cfg.direction),
-                                                                    log.T_ego_from_lidar, ego_radius_m=cfg.ego_radius_m))
+                points = out.attempt(key, lambda: keyframe_points(log, index, cfg))
                 if points is not None:
                     out.values[key] = points
+            accumulated = max(accumulated, sweeps_accumulated(log, cfg))
     values = out.result()
     sizes = [len(v) for v in values.values() if isinstance(v, np.ndarray)]
     context.add_output_metadata({"frames": len(values), "points_mean": float(np.mean(sizes)) if sizes else 0.0,
-                                 "sweeps": cfg.effective_num_sweeps, "direction": cfg.direction, "frame": "keyframe LiDAR"})
+                                 "sweeps": accumulated, "direction": cfg.direction,
+                                 "max_lag_s": cfg.max_lag_s, "frame": "keyframe LiDAR"})
     return versioned_output(context, values, stage_settings("lidar_sweeps", {"labeling": labeling}))
 
 

@@ -41,7 +41,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import best_of, write_results  # noqa: E402
 from cm3d_pipeline.labeling import bev, ground, lifting, motion, shape_fit  # noqa: E402
-from cm3d_pipeline.labeling.accumulate import accumulate_sweeps, lidar_to_global  # noqa: E402
+from cm3d_pipeline.labeling.accumulate import accumulate_sweeps, keyframe_points, lidar_to_global  # noqa: E402
 from cm3d_pipeline.labeling.bev import bev_boxes  # noqa: E402
 from cm3d_pipeline.labeling.config import LabelingConfig  # noqa: E402
 from cm3d_pipeline.labeling.instance_masks import instance_masks  # noqa: E402
@@ -81,8 +81,7 @@ def asset_frames(num_keyframes: int, repeats: int) -> dict:
         with SceneLog(path) as log:
             lanes = LaneIndex.build(log.lanes, cfg.lift.lane_step_m)
             frames = [(instance_masks(log, log.keyframe(i)),
-                       accumulate_sweeps(log.sweeps(i, cfg.sweeps.effective_num_sweeps, cfg.sweeps.direction),
-                                         log.T_ego_from_lidar, ego_radius_m=cfg.sweeps.ego_radius_m)) for i in range(num_keyframes)]
+                       keyframe_points(log, i, cfg.sweeps)) for i in range(num_keyframes)]
 
             def cuboids(i: int) -> object:  # what frame_cuboids runs per keyframe
                 masks, points = frames[i]

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import write_results  # noqa: E402
 from cm3d_pipeline.boxes import empty_boxes  # noqa: E402
 from cm3d_pipeline.evaluation.pseudo_labels import evaluate_box_tables, samples_from_manifest  # noqa: E402
-from cm3d_pipeline.labeling.accumulate import accumulate_sweeps  # noqa: E402
+from cm3d_pipeline.labeling.accumulate import keyframe_points  # noqa: E402
 from cm3d_pipeline.labeling.bev import bev_boxes  # noqa: E402
 from cm3d_pipeline.labeling.config import BEYOND_PAPER_STEPS, LabelingConfig, ablation_configs  # noqa: E402
 from cm3d_pipeline.labeling.fusion import ScoreCalibration, fuse_boxes  # noqa: E402
@@ -83,13 +83,11 @@ def label_scene(log: SceneLog, masks: dict[tuple[str, int], pa.Table], config: L
     """fused_pseudo_labels of every keyframe of one log under one configuration."""
     priors = load_shape_priors(config.lift.shape_priors)
     lanes = LaneIndex.build(log.lanes, config.lift.lane_step_m)
-    sw = config.sweeps
     out = []
     for i in range(log.num_keyframes):
         frame = log.keyframe(i)
         geo = FrameGeometry.from_keyframe(frame)
-        points = accumulate_sweeps(log.sweeps(i, sw.effective_num_sweeps, sw.direction), log.T_ego_from_lidar,
-                                   ego_radius_m=sw.ego_radius_m)
+        points = keyframe_points(log, i, config.sweeps)
         lifted = lift_frame(masks[(log.scene, i)], points, geo, lanes, priors, config.lift, ground=config.ground,
                             motion=config.motion).boxes
         nmsed = nms_3d(lifted, config.nms.thresholds_m2) if config.nms.enabled else lifted

@@ -7,7 +7,7 @@ past sweeps, negative for future ones, 0 for the keyframe's own points).
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -15,6 +15,10 @@ from numpy.typing import NDArray
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.geometry import invert_transform
 from cm3d_pipeline.sensors.records import LidarSweep
+
+if TYPE_CHECKING:
+    from cm3d_pipeline.labeling.config import SweepConfig
+    from cm3d_pipeline.sensors.reader import SceneLog
 
 POINT_COLUMNS = ("x", "y", "z", "intensity", "time_lag_s")
 
@@ -54,6 +58,20 @@ def accumulate_sweeps(sweeps: Sequence[LidarSweep], T_ego_from_lidar: NDArray, *
         out[:, 4] = (t0 - sweep.timestamp_ns) * 1e-9
         parts.append(out)
     return np.concatenate(parts, axis=0)
+
+
+def keyframe_points(log: "SceneLog", index: int, config: "SweepConfig") -> NDArray:
+    """The `lidar_sweeps` points of keyframe `index`: its sweeps as `config` says (count, direction,
+    max lag) accumulated into its LiDAR frame, (N, 5) float32 as accumulate_sweeps returns them."""
+    sweeps = log.sweeps(index, config.effective_num_sweeps, config.direction, max_lag_s=config.max_lag_s)
+    return accumulate_sweeps(sweeps, log.T_ego_from_lidar, ego_radius_m=config.ego_radius_m)
+
+
+def sweeps_accumulated(log: "SceneLog", config: "SweepConfig") -> int:
+    """The most sweeps `keyframe_points` accumulates at any keyframe of the log (1: the keyframes alone),
+    from the log's metadata (no sweep is read)."""
+    return max((len(log.sweep_times(i, config.effective_num_sweeps, config.direction, config.max_lag_s))
+                for i in range(log.num_keyframes)), default=1)
 
 
 def lidar_to_global(points_lidar: NDArray, T_global_from_lidar: NDArray) -> NDArray:

@@ -76,17 +76,26 @@ class SweepConfig:
         direction: "past" (causal, the paper's wording) or "future" (the reference code's choice).
         ego_radius_m: points with |x| and |y| both below this, in each sweep's sensor frame, are
             the ego body and are dropped.
+        max_lag_s: a sweep more than this before (or after) the keyframe is not accumulated,
+            whatever num_sweeps says. Per-object motion moves a moving object's points across the
+            tenths of a second between 10-20 Hz sweeps; across the 0.5 s between the keyframes of
+            an extract without sweep files, a walker smears by a body width and a car by metres
+            (scene-0523, oracle 2D: mAP 0.311 with the two past keyframes, 0.354 with the
+            keyframe alone; pedestrians' AP 0.09 -> 0.44). Such a log's static objects still
+            get every keyframe's points: the scene step pools them per track (`tracks.static_boxes`).
     """
 
     accumulate: bool = True
     num_sweeps: int = 3
     direction: SweepDirection = "past"
     ego_radius_m: float = 1.5
+    max_lag_s: float = 0.3
 
     def __post_init__(self) -> None:
         _require(1 <= self.num_sweeps <= 50, "sweeps.num_sweeps", self.num_sweeps, "must be in [1, 50]")
         _require(self.direction in ("past", "future"), "sweeps.direction", self.direction, "must be 'past' or 'future'")
         _require(self.ego_radius_m >= 0, "sweeps.ego_radius_m", self.ego_radius_m, "must be >= 0")
+        _require(self.max_lag_s >= 0, "sweeps.max_lag_s", self.max_lag_s, "must be >= 0")
 
     @property
     def effective_num_sweeps(self) -> int:

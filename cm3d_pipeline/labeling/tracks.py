@@ -39,6 +39,7 @@ from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes, points_in_
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
 from cm3d_pipeline.errors import SensorLogError
 from cm3d_pipeline.geometry import transform_points, wrap_angle
+from cm3d_pipeline.labeling.accumulate import sweeps_accumulated
 from cm3d_pipeline.labeling.config import LANE_HEADING_CLASSES, LabelingConfig, LiftConfig, MotionConfig, TrackConfig
 from cm3d_pipeline.labeling.lanes import LaneIndex
 from cm3d_pipeline.labeling.lifting import box_attribute
@@ -530,7 +531,7 @@ def refine_log_scene(log: "SceneLog", frames: Sequence[pa.Table], config: Labeli
     poses = _keyframe_poses(log, len(refs), damaged)
     return refine_scene(frames, [r.lidar_timestamp_ns for r in refs], poses, points, lanes, priors, config.tracks,
                         config.motion, config.lift, scene=log.scene,
-                        point_motion=config.motion.enabled and config.sweeps.effective_num_sweeps > 1)
+                        point_motion=config.motion.enabled and sweeps_accumulated(log, config.sweeps) > 1)
 
 
 def _keyframe_poses(log: "SceneLog", count: int, damaged: frozenset[int] | set[int]) -> list[NDArray]:

@@ -330,15 +330,10 @@ class SceneLog:
         msg = next((m for _, time, m in self._messages([topics.ANNOTATIONS], t, t + 1) if time == t), None)
         return self._parse_annotations(msg, index, t)
 
-    def sweeps(self, index: int, num_sweeps: int, direction: SweepDirection = "past") -> list[LidarSweep]:
-        """The keyframe's sweep plus up to num_sweeps - 1 neighbours (past or future), nearest first.
-
-        A neighbour sweep that is missing or damaged is left out with a warning (it costs only
-        itself); a damaged keyframe sweep raises SensorLogError.
-
-        Each sweep stays in the LiDAR frame with the ego pose at its own timestamp, so callers
-        can move it into the keyframe's frame exactly (METHOD.md, LiDAR accumulation).
-        """
+    def sweep_times(self, index: int, num_sweeps: int, direction: SweepDirection = "past",
+                    max_lag_s: float | None = None) -> list[int]:
+        """Timestamps (ns) of the sweeps `sweeps` reads: the keyframe's, then up to num_sweeps - 1
+        neighbours (past or future) nearest first, none more than max_lag_s from the keyframe (None: any)."""
         if num_sweeps < 1:
             raise ValueError(f"num_sweeps must be >= 1, got {num_sweeps}")
         t0 = self._keyframe_ref(index).lidar_timestamp_ns
@@ -349,6 +344,23 @@ class SceneLog:
             chosen = [t for t in all_times if t >= t0][:num_sweeps]
         else:
             raise ValueError(f"direction must be 'past' or 'future', got {direction!r}")
+        if max_lag_s is not None:
+            chosen = [t for t in chosen if abs(t - t0) <= max_lag_s * 1e9]
+        return chosen
+
+    def sweeps(self, index: int, num_sweeps: int, direction: SweepDirection = "past",
+               max_lag_s: float | None = None) -> list[LidarSweep]:
+        """The keyframe's sweep plus up to num_sweeps - 1 neighbours (past or future), nearest first,
+        none more than max_lag_s from the keyframe (None: any).
+
+        A neighbour sweep that is missing or damaged is left out with a warning (it costs only
+        itself); a damaged keyframe sweep raises SensorLogError.
+
+        Each sweep stays in the LiDAR frame with the ego pose at its own timestamp, so callers
+        can move it into the keyframe's frame exactly (METHOD.md, LiDAR accumulation).
+        """
+        chosen = self.sweep_times(index, num_sweeps, direction, max_lag_s)
+        t0 = self._keyframe_ref(index).lidar_timestamp_ns
         wanted_times = set(chosen)
         msgs: dict[int, Any] = {}
         poses: dict[int, NDArray] = {}

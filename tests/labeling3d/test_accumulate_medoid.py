@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,10 +10,14 @@ import pytest
 
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.geometry import invert_transform, make_transform, yaw_to_quat
-from cm3d_pipeline.labeling.accumulate import accumulate_sweeps, lidar_to_global
+from cm3d_pipeline.labeling.accumulate import accumulate_sweeps, keyframe_points, lidar_to_global, sweeps_accumulated
+from cm3d_pipeline.labeling.config import LabelingConfigError, SweepConfig
 from cm3d_pipeline.labeling.medoid import medoid_index, medoid_index_dense, subsample_indices
 from cm3d_pipeline.labeling.priors import ShapePriorError, load_shape_priors
+from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.sensors.records import LidarSweep
+from cm3d_pipeline.synth.config import SynthConfig
+from cm3d_pipeline.synth.generate import generate_scene
 
 T_EGO_FROM_LIDAR = make_transform(yaw_to_quat(np.pi / 2), [0.9, 0.0, 1.8])
 
@@ -37,6 +42,27 @@ def test_static_points_land_on_each_other_and_carry_time_lag() -> None:
     np.testing.assert_allclose(out[:, 4], [0, 0, 0.05, 0.05, 0.1, 0.1], atol=1e-9)
     np.testing.assert_allclose(lidar_to_global(out, poses[0] @ T_EGO_FROM_LIDAR), np.tile(world, (3, 1)), atol=1e-3)
     assert np.all(out[:, 3] == 7.0)
+
+
+def test_sweeps_older_than_the_max_lag_are_not_accumulated(synth_log, tmp_path) -> None:
+    """10 Hz sweeps: the default three (0, 0.1, 0.2 s back). A log whose only sweeps are its 2 Hz
+    keyframes (an extract without sweep files): the keyframe alone, unless max_lag_s allows 1 s."""
+    default = SweepConfig()
+    with SceneLog(synth_log) as log:
+        assert sweeps_accumulated(log, default) == 3
+        np.testing.assert_allclose(np.unique(keyframe_points(log, 1, default)[:, 4]), [0.0, 0.1, 0.2], atol=1e-6)
+        assert sweeps_accumulated(log, SweepConfig(max_lag_s=0.15)) == 2
+    cfg = SynthConfig().with_overrides(num_keyframes=3, image_width=320, image_height=180)
+    cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, sweeps_per_keyframe=1, sweep_rate_hz=2.0, extra_sweeps=0))
+    keyframes_only = generate_scene(tmp_path / "keyframes-only.mcap", cfg, 3, "keyframes-only")
+    with SceneLog(keyframes_only) as log:
+        assert sweeps_accumulated(log, default) == 1
+        assert np.all(keyframe_points(log, 2, default)[:, 4] == 0.0)
+        wide = SweepConfig(max_lag_s=1.5)
+        assert sweeps_accumulated(log, wide) == 3
+        np.testing.assert_allclose(np.unique(keyframe_points(log, 2, wide)[:, 4]), [0.0, 0.5, 1.0], atol=1e-6)
+    with pytest.raises(LabelingConfigError, match="sweeps.max_lag_s"):
+        SweepConfig(max_lag_s=-0.1)
 
 
 def test_ego_body_points_are_dropped_per_sweep() -> None:

@@ -32,10 +32,11 @@ def test_scene_level_labels_beat_the_papers_on_a_real_scene(scene_log: Path, tmp
     paper = score([scene_log], masks, ablation_configs()["+late_fusion"])
     ours = score([scene_log], masks, LabelingConfig())
     print(f"scene-0523, oracle 2D + box masks: paper {paper}\n  defaults {ours}")
-    # Measured 2026-12-18: paper mAP 0.174, NDS 0.127, mATE 0.984, mAOE 1.449; defaults 0.185, 0.168, 0.676, 1.121.
-    assert ours["mAP"] >= paper["mAP"] + 0.005 and ours["mAP"] >= 0.175
-    assert ours["mATE"] <= paper["mATE"] - 0.25
-    assert ours["mAOE"] <= paper["mAOE"] - 0.25
-    assert ours["NDS"] >= paper["NDS"] + 0.03
-    # Not mAVE: a box mask takes in the background around its object, and the per-object motion
-    # measured on it is noise (defaults 3.8 here); with GrabCut masks the defaults reach 0.42 (docs).
+    # Measured 2026-12-25 (keyframes alone, sweeps.max_lag_s): paper mAP 0.192, NDS 0.142, mATE 0.928, mAOE 1.661,
+    # mAVE 1.694; defaults 0.312, 0.255, 0.689, 1.005, 0.703. (2026-12-18, the two past keyframes accumulated:
+    # paper 0.174, 0.127, 0.984, 1.449; defaults 0.185, 0.168, 0.676, 1.121, mAVE 3.8.)
+    assert ours["mAP"] >= paper["mAP"] + 0.08 and ours["mAP"] >= 0.29
+    assert ours["mATE"] <= paper["mATE"] - 0.2
+    assert ours["mAOE"] <= paper["mAOE"] - 0.4
+    assert ours["NDS"] >= paper["NDS"] + 0.08
+    assert ours["mAVE"] <= paper["mAVE"] - 0.7  # velocities from the tracks
