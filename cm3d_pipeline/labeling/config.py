@@ -376,8 +376,8 @@ class TrackConfig:
     """Labels that use the whole scene (the last step of fused_pseudo_labels, labeling/tracks.py).
 
     Attributes:
-        enabled: switch; associate each keyframe's labels with the scene's tracks (Hungarian
-            matching per class group on BEV centre distance after a constant-velocity
+        enabled: switch; associate each keyframe's labels with the scene's tracks (nearest-first
+            matching per class on BEV centre distance after a constant-velocity
             prediction), fill `track_id`, give every box of a track the track's class, and give
             moving tracks their velocity (a linear fit over `velocity_window_s` around each box)
             and, for the classes that move along their heading, the heading of their motion.

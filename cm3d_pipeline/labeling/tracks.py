@@ -6,8 +6,8 @@ fused_pseudo_labels, settings `tracks.*`) takes every keyframe's fused labels of
 
 1. **associates** them into tracks, keyframe by keyframe, as CenterPoint's tracker does on
    nuScenes keyframes: each track's centre is predicted at the keyframe's time with its
-   velocity, and boxes are matched to tracks of the same class by Hungarian matching on BEV
-   centre distance within the class's distance;
+   velocity, and boxes are matched to tracks of the same class nearest first (greedy, as
+   CenterPoint's tracker) on BEV centre distance within the class's distance;
 2. gives **moving tracks** a velocity per box (a linear fit of the track's centres within a time
    window) and, for classes that move along their heading, the heading of their motion;
 3. fits **one box per static track** in the global frame: the LiDAR points of every keyframe
@@ -33,7 +33,6 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
 from cm3d_pipeline.boxes import BOX_SCHEMA, boxes_table, empty_boxes, points_in_boxes
 from cm3d_pipeline.classes import AGNOSTIC_CLASS
@@ -124,7 +123,7 @@ def associate(frames: Sequence[pa.Table], times_s: Sequence[float], config: Trac
 
 def _match(xy: NDArray, tracks: list[Track], t: float, config: TrackConfig,
            motion: MotionConfig) -> list[tuple[int, Track, bool]]:
-    """Hungarian matching of boxes to tracks on the distance to each track's predicted centre, gated.
+    """Nearest-first matching of boxes to tracks on the distance to each track's predicted centre, gated.
 
     The gate is the class's distance; a track seen once (its speed unknown) may also reach as far
     as its class moves in the time since (the wide gate, flagged: such a link counts only when a
@@ -139,9 +138,27 @@ def _match(xy: NDArray, tracks: list[Track], t: float, config: TrackConfig,
         dt = t - k.times_s[-1]
         near[j] = config.max_distance_m.get(k.cls, 2.0) * (1 + max(0.0, dt - 0.5))
         gate[j] = max(near[j], motion.max_speed_mps.get(k.cls, 0.0) * dt if len(k.xy) == 1 else 0.0)
-    cost = np.where(distance <= gate[None], distance, 1e6)
-    r, c = linear_sum_assignment(cost)
-    return [(int(i), tracks[j], bool(distance[i, j] > near[j])) for i, j in zip(r, c) if cost[i, j] < 1e6]
+    return [(i, tracks[j], bool(distance[i, j] > near[j])) for i, j in _greedy_pairs(distance, gate)]
+
+
+def _greedy_pairs(distance: NDArray, gate: NDArray) -> list[tuple[int, int]]:
+    """(box, track) pairs, nearest first, each box and track at most once, each within its track's gate.
+
+    Not Hungarian: a minimum-cost assignment first maximises the number of pairs, so in a row of
+    parked cars 6 m apart it gives up a 0 m pair to chain every car onto its neighbour through the
+    wide gate (one fast "track"); nearest-first keeps the 0 m pairs, as CenterPoint's tracker does.
+    """
+    rows, cols = np.nonzero(distance <= gate[None])
+    order = np.argsort(distance[rows, cols], kind="stable")
+    used_rows: set[int] = set()
+    used_cols: set[int] = set()
+    pairs = []
+    for i, j in zip(rows[order].tolist(), cols[order].tolist()):
+        if i not in used_rows and j not in used_cols:
+            used_rows.add(i)
+            used_cols.add(j)
+            pairs.append((i, j))
+    return pairs
 
 
 def refine_scene(frames: Sequence[pa.Table], timestamps_ns: Sequence[int], ego_poses: Sequence[NDArray],
@@ -325,6 +342,8 @@ class _Evidence:
         length = float(np.median([b["length"] for b in boxes]))
         if speed < self.motion.min_speed_mps or speed * float(np.ptp(t)) < max(self.config.min_travel_m, length):
             return False
+        if _median_step_speed(t, np.asarray(k.xy), v) < self.motion.min_speed_mps:
+            return False  # it jumped once (onto a neighbour) and otherwise stood still
         agrees = own_moving & _agrees(own, v)
         if len(t) == 2:  # two boxes are two objects as often as one moving: both must move by their own points
             return bool(agrees.all())
@@ -347,6 +366,19 @@ class _Evidence:
             after = len(_points_in_box(self.frame_points(k.frames[i + 1 + int(later[0])]), boxes[i], 0.0))
             votes.append(after < _VACATED_RATIO * before)
         return not votes or 2 * sum(votes) >= len(votes)
+
+
+def _median_step_speed(t: NDArray, xy: NDArray, v: NDArray) -> float:
+    """The median over consecutive boxes of their step along the fitted velocity v, per second.
+
+    A mover steps every keyframe; a track that stood on one bicycle of a rack and then on its
+    neighbour 3 m away has one long step among short ones, which a line through its centres
+    (or the median of all pairs' slopes) reads as motion at 2 m/s.
+    """
+    direction = v / max(float(np.hypot(*v)), 1e-9)
+    dt = np.diff(t)
+    ok = dt > 0
+    return float(np.median((np.diff(xy, axis=0)[ok] @ direction) / dt[ok])) if ok.any() else 0.0
 
 
 def _moves(velocity: NDArray, motion: MotionConfig) -> NDArray:

@@ -136,6 +136,33 @@ def test_parked_cars_in_a_row_seen_in_turn_do_not_become_a_fast_track() -> None:
     assert min(abs(r["x"] - 10.0) for r in rows) < 0.6 and min(abs(r["x"] - 15.5) for r in rows) < 0.6
 
 
+def test_a_row_of_parked_cars_passed_by_the_ego_stays_parked_car_by_car() -> None:
+    """The ego sees three of a row of parked cars 6.4 m apart at a time, the window moving along.
+    A minimum-cost assignment would chain each track onto the next car (one 12.8 m/s "track" per
+    keyframe); nearest-first matching keeps each car on its own track. No point reader: nothing
+    but the boxes says whether a place was vacated."""
+    cars = [_car(f"c{k}", 10.0 + 6.4 * k, 4.0, 0.0) for k in range(N + 2)]
+    seen = {f"c{k}": [f for f in range(N) if k - 2 <= f <= k] for k in range(N + 2)}
+    frames, times, poses, _ = _scene(cars, seen=seen, noise_m=0.2)
+    result = _refine(frames, times, poses, None)
+    rows = [r for t in result.boxes for r in t.to_pylist()]
+    assert rows and all(r["vx"] == 0.0 and r["vy"] == 0.0 for r in rows)
+    for k in range(2, N):  # every car seen three times is one track
+        assert len({r["track_id"] for r in _rows_near(result, 10.0 + 6.4 * k, 4.0, radius=1.5)}) == 1, k
+
+
+def test_a_track_that_steps_once_onto_a_neighbour_does_not_move() -> None:
+    """Two bicycles 2.5 m apart in a rack: the first seen in keyframes 0-4, the second in 5-9.
+    The track steps once, which a line through its centres reads as 0.5 m/s over 4.5 s."""
+    a, b = _car("a", 20.0, 4.0, 0.0, cls="barrier"), _car("b", 22.5, 4.0, 0.0, cls="barrier")
+    a, b = ({**bike, "class": "bicycle", "length": 1.7, "width": 0.6} for bike in (a, b))
+    frames, times, poses, _ = _scene([a, b], seen={"a": [0, 1, 2, 3, 4], "b": [5, 6, 7, 8, 9]}, noise_m=0.1)
+    result = _refine(frames, times, poses, None)
+    rows = [r for t in result.boxes for r in t.to_pylist()]
+    assert len(rows) == N and len({r["track_id"] for r in rows}) == 1  # one track, as matching gives it
+    assert all(r["vx"] == 0.0 and r["vy"] == 0.0 for r in rows)
+
+
 def test_persistence_fills_a_gap_and_drops_a_lone_low_score_box() -> None:
     car = _car("car", 12.0, 4.0, 0.0)
     ghost = {**_car("ghost", 30.0, -8.0, 0.0, cls="barrier"), "score": 0.1}
