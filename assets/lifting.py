@@ -143,7 +143,7 @@ def bev_boxes(context: dg.AssetExecutionContext, labeling: LabelingSettings, sen
     return versioned_output(context, out, stage_settings("bev_boxes", {"labeling": labeling, "segmenter": segmenter}))
 
 
-@frame_asset(GROUP, code_version="6", deps=["fusion_calibration"],
+@frame_asset(GROUP, code_version="7", deps=["fusion_calibration"],
              nms_cuboids=dg.AssetIn(partition_mapping=SCENE_FRAMES), bev_boxes=dg.AssetIn(partition_mapping=SCENE_FRAMES))
 def fused_pseudo_labels(context: dg.AssetExecutionContext, labeling: LabelingSettings, label_store: LabelStoreRoot,
                         sensor_logs: SensorLogStore, scene_manifest: dict[str, dict], nms_cuboids: FrameInputs,
