@@ -90,6 +90,11 @@ class CameraConfig:
             ImageNet weights), loaded when a training run starts, before `init`'s weights (which win
             where they fit); "" = random initialisation. Prediction never reads it: the checkpoint
             holds the trained weights.
+        depth_loss_weight: weight of the LiDAR depth supervision of the depth bins (BEVDepth's
+            idea): during training, each image-feature cell that a LiDAR point of its frame falls
+            in gets the cross-entropy of its depth distribution against the bin of the nearest
+            such point, averaged over those cells and added to the loss (term "depth"); 0 = off
+            (LSS and BEVFusion learn depth from the detection loss alone).
     """
 
     preset: str = "nuscenes"
@@ -107,6 +112,7 @@ class CameraConfig:
     augment_flip: bool = True
     augment_rotate_deg: tuple[float, float] = (0.0, 0.0)  # off: a checkpoint written before the field reads back as trained
     backbone_weights: str = ""
+    depth_loss_weight: float = 0.0
 
     def __post_init__(self) -> None:
         h_w = self.image_size
@@ -130,6 +136,7 @@ class CameraConfig:
         rot = self.augment_rotate_deg
         _require(len(rot) == 2 and -45.0 <= rot[0] <= rot[1] <= 45.0, "camera.augment_rotate_deg", rot,
                  "must be (low, high) degrees with -45 <= low <= high <= 45")
+        _require(self.depth_loss_weight >= 0, "camera.depth_loss_weight", self.depth_loss_weight, "must be >= 0")
         for name in ("neck_channels", "context_channels", "bev_channels", "fuser_channels", "bev_downsample"):
             _require(getattr(self, name) >= 1, f"camera.{name}", getattr(self, name), "must be >= 1")
 

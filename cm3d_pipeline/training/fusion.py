@@ -112,17 +112,22 @@ class CameraBranch(nn.Module):
         return self.neck([stages[i] for i in self.neck_stages])
 
     def forward(self, camera: CameraInputs) -> Tensor:
+        return self.canvas_and_depth(camera, with_depth=False)[0]
+
+    def canvas_and_depth(self, camera: CameraInputs, with_depth: bool) -> tuple[Tensor, Tensor | None]:
+        """The BEV map and, with_depth, the view transform's depth logits (None without cameras)."""
         B, N = camera.images.shape[:2]
         mask = camera.camera_mask.to(torch.bool)
         valid = mask.reshape(-1)
         if not bool(valid.any()):
             nx, ny = self.view_transform.out_grid_shape
-            return camera.images.new_zeros(B, self.view_transform.out_channels, ny, nx)
+            return camera.images.new_zeros(B, self.view_transform.out_channels, ny, nx), None
         present = self.image_features(camera.images.flatten(0, 1)[valid])
         features = present.new_zeros(B * N, *present.shape[1:])
         features = features.index_put((torch.nonzero(valid).squeeze(1),), present)
-        return self.view_transform(features.view(B, N, *present.shape[1:]), camera.intrinsics, camera.T_lidar_from_camera,
-                                   camera.image_size, camera.bev_aug, mask)
+        out = self.view_transform(features.view(B, N, *present.shape[1:]), camera.intrinsics, camera.T_lidar_from_camera,
+                                  camera.image_size, camera.bev_aug, mask, return_depth=with_depth)
+        return out if with_depth else (out, None)
 
 
 class ConvFuser(nn.Module):
@@ -171,14 +176,22 @@ class BEVFusion(nn.Module):
 
     def bev_features(self, points: Tensor, batch_index: Tensor, batch_size: int, camera: CameraInputs) -> Tensor:
         """(B, fuser_channels, ny, nx) fused canvas."""
+        return self._features_and_depth(points, batch_index, batch_size, camera)[0]
+
+    def _features_and_depth(self, points: Tensor, batch_index: Tensor, batch_size: int,
+                            camera: CameraInputs) -> tuple[Tensor, Tensor | None]:
         if camera.batch_size != batch_size:
             raise TrainingDataError(f"camera inputs hold {camera.batch_size} frames, the points {batch_size}")
         pillars = self.pillarizer(points, batch_index, batch_size)
         lidar = scatter_to_bev(self.encoder(pillars), pillars.pillar_keys, batch_size, self.config.grid)
-        return self.fuser([lidar, self.camera(camera).to(lidar.dtype)])
+        canvas, depth = self.camera.canvas_and_depth(camera, _supervises_depth(self))
+        return self.fuser([lidar, canvas.to(lidar.dtype)]), depth
 
     def forward(self, points: Tensor, batch_index: Tensor, batch_size: int, camera: CameraInputs) -> DetectorOutput:
-        return self.head(self.neck(self.backbone(self.bev_features(points, batch_index, batch_size, camera))))
+        features, depth = self._features_and_depth(points, batch_index, batch_size, camera)
+        output = self.head(self.neck(self.backbone(features)))
+        output.depth_logits = depth
+        return output
 
 
 class BEVFusionC(nn.Module):
@@ -202,7 +215,15 @@ class BEVFusionC(nn.Module):
         return self.camera(camera)
 
     def forward(self, camera: CameraInputs) -> DetectorOutput:
-        return self.head(self.neck(self.backbone(self.bev_features(camera))))
+        canvas, depth = self.camera.canvas_and_depth(camera, _supervises_depth(self))
+        output = self.head(self.neck(self.backbone(canvas)))
+        output.depth_logits = depth
+        return output
+
+
+def _supervises_depth(model: nn.Module) -> bool:
+    """Whether a camera model in its forward pass hands out its depth logits: in training, with a depth loss weight."""
+    return model.training and model.camera_config.depth_loss_weight > 0
 
 
 def build_camera_branch(config: TrainingConfig, camera_config: CameraConfig) -> CameraBranch:

@@ -35,9 +35,15 @@ class TaskOutput:
 
 @dataclass
 class DetectorOutput:
-    """The CenterPoint forward result: one TaskOutput per task group, in config order."""
+    """The CenterPoint forward result: one TaskOutput per task group, in config order.
+
+    depth_logits: a camera model in training with `camera.depth_loss_weight` > 0 adds its view
+    transform's (Nv, D, fh, fw) depth logits (present cameras in (frame, camera) order) for the
+    depth supervision; None otherwise.
+    """
 
     tasks: list[TaskOutput]
+    depth_logits: Tensor | None = None
 
 
 def _branch(in_ch: int, hidden: int, out_ch: int, num_convs: int, kernel: int, momentum: float) -> nn.Sequential:

@@ -20,7 +20,7 @@ from cm3d_pipeline.training.targets import TaskTargets
 
 # Named groups of box-code entries reported as separate loss terms.
 CODE_TERMS = {"offset": (0, 2), "z": (2, 3), "size": (3, 6), "velocity": (6, 8), "rotation": (8, 10)}
-LOSS_TERMS = ("loss", "heatmap") + tuple(CODE_TERMS)
+LOSS_TERMS = ("loss", "heatmap") + tuple(CODE_TERMS) + ("depth",)
 _PROB_CLAMP = 1e-4
 
 
@@ -94,3 +94,13 @@ def centerpoint_loss(
     box_total = sum(terms[name] for name in CODE_TERMS)
     terms["loss"] = terms["heatmap"] + config.regression_weight * box_total
     return terms
+
+
+def depth_loss(depth_logits: Tensor, target_bins: Tensor) -> Tensor:
+    """Mean cross-entropy of the depth logits (Nv, D, fh, fw) against the target bins (Nv, fh, fw),
+    over the cells that have one (target >= 0); 0 when none has."""
+    seen = target_bins >= 0
+    if not bool(seen.any()):
+        return depth_logits.sum() * 0.0
+    logits = depth_logits.float().permute(0, 2, 3, 1)[seen]  # (M, D)
+    return torch.nn.functional.cross_entropy(logits, target_bins[seen])

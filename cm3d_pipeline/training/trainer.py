@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from cm3d_pipeline.atomic import atomic_write_json, remove_stale_partials
 from cm3d_pipeline.training.camera_config import CAMERA_MODELS, CameraConfig
@@ -43,9 +43,10 @@ from cm3d_pipeline.training.errors import CheckpointError, TrainingDataError
 from cm3d_pipeline.training.frames import FrameRef
 from cm3d_pipeline.training.image_backbone import load_image_backbone_weights
 from cm3d_pipeline.training.fusion import build_model, check_model_kind, forward_model
-from cm3d_pipeline.training.losses import LOSS_TERMS, centerpoint_loss
+from cm3d_pipeline.training.losses import LOSS_TERMS, centerpoint_loss, depth_loss
 from cm3d_pipeline.training.model import count_parameters
 from cm3d_pipeline.training.training_set import TrainingSet
+from cm3d_pipeline.training.view_transform import depth_bin_targets
 
 logger = logging.getLogger(__name__)
 
@@ -216,6 +217,8 @@ def _run_epoch(net: nn.Module, model: nn.Module, kind: str, dataset: TrainingDat
         with autocast:
             output = forward_model(net, kind, frames.points, frames.batch_index, frames.size, frames.camera)
         terms = centerpoint_loss(output, frames.targets, config.loss, count_reducer=reducer)
+        if output.depth_logits is not None:
+            _add_depth_term(terms, output.depth_logits, frames, model)
         # DDP averages gradients over processes; the loss is already normalised by global counts
         scaler.scale(terms["loss"] * proc.world_size).backward()
         scaler.unscale_(optimizer)
@@ -237,6 +240,19 @@ def _run_epoch(net: nn.Module, model: nn.Module, kind: str, dataset: TrainingDat
     record.update({"lr": float(scheduler.get_last_lr()[0]), "steps": steps, "seconds": seconds,
                    "frames_per_s": steps * batch / seconds if seconds > 0 else 0.0, "step_loss": step_losses})
     return record
+
+
+def _add_depth_term(terms: dict[str, Tensor], depth_logits: Tensor, frames: Any, model: nn.Module) -> None:
+    """A camera model's LiDAR depth supervision (`camera.depth_loss_weight`): term "depth", added to the loss in place.
+
+    Camera models train in one process, so the term needs no reduction over processes.
+    """
+    cam = frames.camera
+    bins = depth_bin_targets(frames.points, frames.batch_index, cam.intrinsics, cam.T_lidar_from_camera, cam.bev_aug,
+                             cam.camera_mask, cam.image_size, tuple(depth_logits.shape[-2:]),
+                             model.camera.view_transform.depths_m)
+    terms["depth"] = depth_loss(depth_logits, bins)
+    terms["loss"] = terms["loss"] + model.camera_config.depth_loss_weight * terms["depth"]
 
 
 def _optimiser(model: nn.Module, config: TrainingConfig, total_steps: int) -> tuple[torch.optim.Optimizer, Any]:

@@ -182,8 +182,9 @@ class LSSViewTransform(nn.Module):
         return (nx // self.downsample_factor, ny // self.downsample_factor)
 
     def forward(self, features: Tensor, intrinsics: Tensor, T_lidar_from_camera: Tensor, image_size: tuple[int, int],
-                bev_aug: Tensor | None = None, camera_mask: Tensor | None = None) -> Tensor:
-        """BEV canvas of the cameras of each frame.
+                bev_aug: Tensor | None = None, camera_mask: Tensor | None = None,
+                return_depth: bool = False) -> Tensor | tuple[Tensor, Tensor | None]:
+        """BEV canvas of the cameras of each frame (and, with return_depth, the depth logits).
 
         Args:
             features: (B, Ncam, C_in, fh, fw) image features.
@@ -195,14 +196,17 @@ class LSSViewTransform(nn.Module):
                 read: they may hold anything); None = all present.
 
         Returns:
-            (B, out_channels, ny, nx) on `pool_grid` divided by `downsample`.
+            (B, out_channels, ny, nx) on `pool_grid` divided by `downsample`; with return_depth
+            also the (Nv, D, fh, fw) depth logits of the present cameras in (frame, camera) order
+            (None when no camera is present).
         """
         B, N = features.shape[:2]
         mask = features.new_ones(B, N, dtype=torch.bool) if camera_mask is None else camera_mask.to(torch.bool)
         nx, ny = self.out_grid_shape
         if not bool(mask.any()):
             # nothing to lift; the depth net's BatchNorm must not see an empty batch
-            return features.new_zeros(B, self.out_channels, ny, nx)
+            empty = features.new_zeros(B, self.out_channels, ny, nx)
+            return (empty, None) if return_depth else empty
         valid = mask.reshape(-1)
         x = features.flatten(0, 1)[valid]
         frame = torch.arange(B, device=features.device).repeat_interleave(N)[valid]
@@ -216,4 +220,58 @@ class LSSViewTransform(nn.Module):
         canvas = bev_pool(lifted, points, frame[:, None, None, None].expand(lifted.shape[:4]), B, self.pool_grid)
         canvas = self.downsample(canvas)
         # a frame without cameras sees nothing, also after the downsample block's BN biases
-        return canvas * mask.any(dim=1).to(canvas.dtype)[:, None, None, None]
+        canvas = canvas * mask.any(dim=1).to(canvas.dtype)[:, None, None, None]
+        return (canvas, logits[:, : self.num_depth_bins]) if return_depth else canvas
+
+
+def depth_bin_targets(points: Tensor, batch_index: Tensor, intrinsics: Tensor, T_lidar_from_camera: Tensor,
+                      bev_aug: Tensor, camera_mask: Tensor, image_size: tuple[int, int], feature_size: tuple[int, int],
+                      depths_m: Tensor) -> Tensor:
+    """The depth bin each image-feature cell of each present camera sees: that of the nearest LiDAR
+    point of its frame projected into the cell, -1 where none falls (BEVDepth's depth labels).
+
+    A point goes back through the frame's LiDAR-frame augmentation and the camera's extrinsics to
+    the camera frame, in front of it by at least the first bin's depth, then through the augmented
+    K to a pixel; cell (v, u) covers the pixels whose centres `frustum_points` puts in it. The bin
+    is the nearest of the (evenly spaced) `depths_m`; points beyond the last bin by more than half
+    a step are left out.
+
+    Args:
+        points: (P, >=3) float points of the batch (keyframe LiDAR frame, augmented).
+        batch_index: (P,) int64 frame of each point.
+        intrinsics, T_lidar_from_camera: (B, Ncam, 3, 3) and (B, Ncam, 4, 4), as CameraInputs.
+        bev_aug: (B, 4, 4) the LiDAR-frame augmentation of each frame.
+        camera_mask: (B, Ncam) bool, the present cameras.
+        image_size: (H, W) pixels; feature_size: (fh, fw) cells.
+        depths_m: (D,) depth of each bin, evenly spaced.
+
+    Returns:
+        (Nv, fh, fw) int64, Nv the present cameras in (frame, camera) order.
+    """
+    (H, W), (fh, fw) = image_size, feature_size
+    B, N = camera_mask.shape
+    depths = depths_m.to(torch.float64)
+    step = float(depths[1] - depths[0]) if len(depths) > 1 else 1.0
+    out = []
+    for b, n in torch.nonzero(camera_mask.to(torch.bool)).tolist():  # (frame, camera) order, as `valid` in forward
+        T = (bev_aug[b].to(torch.float64) @ T_lidar_from_camera[b, n].to(torch.float64))
+        camera_from_lidar = torch.linalg.inv(T)
+        p = points[batch_index == b, :3].to(torch.float64)
+        cam = p @ camera_from_lidar[:3, :3].T + camera_from_lidar[:3, 3]
+        z = cam[:, 2]
+        ahead = z >= float(depths[0])
+        pix = cam[ahead] @ intrinsics[b, n].to(torch.float64).T
+        u, v, z = pix[:, 0] / pix[:, 2], pix[:, 1] / pix[:, 2], z[ahead]
+        cu = torch.floor((u + 0.5) * fw / W).long()
+        cv = torch.floor((v + 0.5) * fh / H).long()
+        k = torch.round((z - depths[0]) / step).long()
+        ok = (cu >= 0) & (cu < fw) & (cv >= 0) & (cv < fh) & (k < len(depths))
+        nearest = torch.full((fh * fw,), float("inf"), dtype=torch.float64, device=points.device)
+        nearest = nearest.scatter_reduce(0, cv[ok] * fw + cu[ok], z[ok], reduce="amin")
+        seen = torch.isfinite(nearest)
+        bins = torch.full((fh * fw,), -1, dtype=torch.long, device=points.device)
+        bins[seen] = torch.round((nearest[seen] - depths[0]) / step).long()
+        out.append(bins.view(fh, fw))
+    if not out:
+        return torch.zeros((0, fh, fw), dtype=torch.long, device=points.device)
+    return torch.stack(out)

@@ -21,10 +21,10 @@ from cm3d_pipeline.training.fusion import (
 )
 from cm3d_pipeline.training.head import DetectorOutput
 from cm3d_pipeline.training.image_backbone import ResNetBackbone, load_image_backbone_weights
-from cm3d_pipeline.training.losses import centerpoint_loss
+from cm3d_pipeline.training.losses import centerpoint_loss, depth_loss
 from cm3d_pipeline.training.model import build_centerpoint
 from cm3d_pipeline.training.targets import TaskTargets, assign_targets
-from cm3d_pipeline.training.view_transform import LSSViewTransform, bev_pool, frustum_points, lift_features
+from cm3d_pipeline.training.view_transform import LSSViewTransform, bev_pool, depth_bin_targets, frustum_points, lift_features
 from tests.training._data import tiny
 
 GRID = GridConfig(point_range_m=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0), pillar_size_m=(1.0, 1.0))
@@ -401,3 +401,66 @@ def test_image_backbone_weights_round_trip_and_a_wrong_file_names_file_and_key(t
         message = str(info.value)
         assert str(tmp_path / name) in message and problem in message, message
         assert "\n" not in message
+
+
+def test_depth_targets_give_each_cell_the_bin_of_its_nearest_point() -> None:
+    """A level camera looking along +x with cell (v=3, u=10) on its optical axis (as above): a point
+    15 m ahead on the axis and one 22 m ahead behind it mark that cell with 15 m's bin; a point in
+    another cell marks that one; points behind the camera or past the last bin mark nothing. The
+    LiDAR-frame augmentation moves the points and the camera alike, so the labels do not change."""
+    K = _K(60.0, 60.0, 83.5, 27.5)
+    T = _T_lidar_from_camera((1.5, 0.3, 1.6), 0.0)
+    points = torch.tensor([[16.5, 0.3, 1.6], [23.5, 0.3, 1.6],    # on the axis: 15 m and, hidden behind it, 22 m
+                           [6.5, 0.3 - 5.0 * 24 / 60, 1.6],       # 5 m ahead, 24 px (3 cells) right of the centre: cell u = 13
+                           [-8.0, 0.3, 1.6], [60.0, 0.3, 1.6]],   # behind the camera; 58.5 m, past the last bin
+                          dtype=torch.float64)
+    depths = DEPTHS
+    step = float(depths[1] - depths[0])
+    args = (K[None, None], T[None, None], torch.eye(4, dtype=torch.float64)[None], torch.ones(1, 1, dtype=torch.bool),
+            IMAGE, FEATURE, depths)
+    bins = depth_bin_targets(points, torch.zeros(len(points), dtype=torch.long), *args)
+    assert bins.shape == (1, *FEATURE)
+    expected = torch.full(FEATURE, -1, dtype=torch.long)
+    expected[3, 10] = round((15.0 - float(DEPTHS[0])) / step)
+    expected[3, 13] = round((5.0 - float(DEPTHS[0])) / step)
+    assert torch.equal(bins[0], expected), torch.nonzero(bins[0] >= 0).tolist()
+    # rotate the world (points and camera) by the same augmentation: the same labels
+    aug = _rotation_z(0.7)
+    moved = points @ aug[:3, :3].T
+    rotated = depth_bin_targets(moved, torch.zeros(len(points), dtype=torch.long), K[None, None], T[None, None], aug[None],
+                                torch.ones(1, 1, dtype=torch.bool), IMAGE, FEATURE, depths)
+    assert torch.equal(rotated, bins)
+    # a point of another frame is not this frame's
+    other = depth_bin_targets(points, torch.ones(len(points), dtype=torch.long), *args)
+    assert bool((other < 0).all())
+
+
+def test_depth_supervision_adds_a_term_that_training_drives_down() -> None:
+    """With camera.depth_loss_weight > 0 a training forward pass hands out the depth logits, the
+    trainer's depth term is finite and falls over a few steps on one batch; in eval mode, or
+    with the weight 0, no logits come out (prediction and the default runs are unchanged)."""
+    config, camera_config = _small_configs()
+    supervised = camera_config.with_overrides(depth_loss_weight=1.0)
+    model = build_bevfusion_c(config, supervised, seed=0).train()
+    g = torch.Generator().manual_seed(7)
+    cams = _camera_inputs(2, g)
+    points, frames = _lidar_batch([torch.tensor([[6.0, 2.0, -0.8, 4.5, 1.9, 1.6, 0.3, 0.0, 0.0]]),
+                                   torch.tensor([[1.0, -7.0, -0.8, 4.2, 1.8, 1.5, -1.2, 0.0, 0.0]])], g)
+    bins = depth_bin_targets(points, frames, cams.intrinsics, cams.T_lidar_from_camera, cams.bev_aug, cams.camera_mask,
+                             cams.image_size, supervised.feature_size, model.camera.view_transform.depths_m)
+    assert int((bins >= 0).sum()) > 20
+    opt = torch.optim.AdamW(model.parameters(), 3e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(15):
+        out = model(cams)
+        assert out.depth_logits is not None and out.depth_logits.shape == (8, len(supervised.depth_values_m), *supervised.feature_size)
+        loss = depth_loss(out.depth_logits, bins)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        losses.append(float(loss.detach()))
+    assert math.isfinite(losses[0]) and losses[-1] < 0.5 * losses[0], losses
+    assert model.eval()(cams).depth_logits is None
+    assert build_bevfusion_c(config, camera_config, seed=0).train()(cams).depth_logits is None
+    with pytest.raises(TrainingConfigError, match="camera.depth_loss_weight"):
+        camera_config.with_overrides(depth_loss_weight=-1.0)
