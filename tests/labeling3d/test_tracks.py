@@ -15,7 +15,7 @@ from cm3d_pipeline.boxes import boxes_table, empty_boxes
 from cm3d_pipeline.geometry import make_transform, wrap_angle, yaw_to_quat
 from cm3d_pipeline.labeling.config import LabelingConfig
 from cm3d_pipeline.labeling.priors import load_shape_priors
-from cm3d_pipeline.labeling.tracks import INTERPOLATED, refine_scene
+from cm3d_pipeline.labeling.tracks import INTERPOLATED, _static_centre, refine_scene
 
 DT_S = 0.5
 N = 10
@@ -161,6 +161,22 @@ def test_a_track_that_steps_once_onto_a_neighbour_does_not_move() -> None:
     rows = [r for t in result.boxes for r in t.to_pylist()]
     assert len(rows) == N and len({r["track_id"] for r in rows}) == 1  # one track, as matching gives it
     assert all(r["vx"] == 0.0 and r["vy"] == 0.0 for r in rows)
+
+
+def test_a_static_fit_pulled_outside_its_boxes_spread_gives_way_to_their_median() -> None:
+    """The pooled points' fit stands where it lies within the spread of the track's own boxes (their
+    median distance to their median); pulled farther (by a neighbour's or an occluder's points) the
+    boxes' median stands instead; boxes that agree to a few centimetres still allow 0.25 m."""
+    rng = np.random.default_rng(3)
+    centres = np.array([12.0, 4.0]) + rng.normal(0, 0.5, (9, 2))
+    median = np.median(centres, axis=0)
+    spread = np.median(np.linalg.norm(centres - median, axis=1))
+    near = median + [0.8 * spread, 0.0]
+    assert np.array_equal(_static_centre(centres, near), near)
+    assert np.array_equal(_static_centre(centres, median + [1.2 * spread, 0.0]), median)
+    tight = np.array([[12.0, 4.0], [12.02, 4.0], [12.0, 4.01]])
+    assert np.array_equal(_static_centre(tight, np.array([12.2, 4.0])), np.array([12.2, 4.0]))
+    assert np.array_equal(_static_centre(tight, np.array([12.4, 4.0])), np.median(tight, axis=0))
 
 
 def test_persistence_fills_a_gap_and_drops_a_lone_low_score_box() -> None:
