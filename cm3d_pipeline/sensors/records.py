@@ -110,6 +110,13 @@ class SceneInfo:
     description: str = ""
 
     @property
+    def keyframes_only(self) -> bool:
+        """Whether every sweep the log lists is a keyframe's (an extract without sweep files): its
+        "sweeps" are then 0.5 s apart, too far for accumulating them into one frame."""
+        keyframe_times = {k.lidar_timestamp_ns for k in self.keyframes}
+        return bool(self.sweep_timestamps_ns) and set(self.sweep_timestamps_ns) <= keyframe_times
+
+    @property
     def time_span_ns(self) -> tuple[int, int]:
         """First and last sweep timestamps."""
         if not self.sweep_timestamps_ns:

@@ -124,7 +124,11 @@ class FrameReader:
             path = self.log_dir / f"{scene}.mcap"
             if not path.is_file():
                 raise TrainingDataError(f"scene {scene}: no sensor log {path}")
-            self._logs[scene] = SceneLog(path)
+            log = SceneLog(path)
+            if log.info.keyframes_only and self.data.num_sweeps > 1:
+                logger.warning("scene %s lists no sweeps between its keyframes: training reads each keyframe's own LiDAR "
+                               "(data.num_sweeps %d would accumulate keyframes 0.5 s apart)", scene, self.data.num_sweeps)
+            self._logs[scene] = log
         return self._logs[scene]
 
     def frames(self, scene: str) -> list[FrameRef]:
@@ -145,7 +149,10 @@ class FrameReader:
                             ego_translation=(float(ego[0]), float(ego[1]), float(ego[2])))
 
     def points(self, ref: FrameRef) -> NDArray:
-        """(N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s."""
+        """(N, 5) float32 x, y, z (keyframe LiDAR frame), intensity, time lag s.
+
+        From the log: the keyframe's sweep and `data.num_sweeps - 1` past ones; the keyframe's
+        alone from a log whose only sweeps are its keyframes (`SceneInfo.keyframes_only`)."""
         if self.data.points_source == "lidar_sweeps" and self.labels is not None:
             if self.labels.find("lidar_sweeps", ref.scene, ref.key) is None:
                 raise TrainingDataError(f"frame {ref}: no stored lidar_sweeps under {self.labels.root}; materialize it "
@@ -155,7 +162,8 @@ class FrameReader:
                 raise TrainingDataError(f"frame {ref}: stored lidar_sweeps have shape {pts.shape}, expected (N, 5)")
             return pts
         log = self.log(ref.scene)
-        sweeps = log.sweeps(self._check_index(log, ref), self.data.num_sweeps, "past")
+        num_sweeps = 1 if log.info.keyframes_only else self.data.num_sweeps  # an extract's keyframes are 0.5 s apart
+        sweeps = log.sweeps(self._check_index(log, ref), num_sweeps, "past")
         return accumulate_sweeps(sweeps, log.T_ego_from_lidar, ego_radius_m=self.data.ego_radius_m)
 
     def close(self) -> None:

@@ -16,6 +16,7 @@ import pytest
 from bench.study_label_quality import cached_masks, score
 from cm3d_pipeline.importers.nuscenes import import_nuscenes
 from cm3d_pipeline.labeling.config import LabelingConfig, ablation_configs
+from cm3d_pipeline.sensors.reader import SceneLog
 
 pytestmark = pytest.mark.slow
 
@@ -24,6 +25,8 @@ pytestmark = pytest.mark.slow
 def scene_log(nusc_scene_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     (result,) = import_nuscenes(nusc_scene_dir, tmp_path_factory.mktemp("scene0523"), version="v1.0-mini-extract")
     assert (result.keyframes, result.sweeps, result.images) == (40, 40, 240)
+    with SceneLog(result.path) as log:
+        assert log.info.keyframes_only  # no sweep files: its sweeps are its keyframes, nothing to accumulate
     return result.path
 
 

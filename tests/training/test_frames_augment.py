@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -13,12 +14,14 @@ from cm3d_pipeline.boxes import points_in_boxes
 from cm3d_pipeline.evaluation.iou import bev_iou_matrix
 from cm3d_pipeline.geometry import make_transform, quat_to_matrix
 from cm3d_pipeline.labelstore import LabelStore
+from cm3d_pipeline.synth.config import SynthConfig
+from cm3d_pipeline.synth.generate import generate_scene
 from cm3d_pipeline.training.augment import augment_frame, flip_frame, rotate_frame
 from cm3d_pipeline.training.config import AugmentConfig
 from cm3d_pipeline.training.copy_paste import ObjectDatabase, paste_objects
 from cm3d_pipeline.training.dataset import TrainingDataset
 from cm3d_pipeline.training.errors import TrainingDataError
-from cm3d_pipeline.training.frames import FrameRef, boxes_from_lidar, boxes_to_lidar
+from cm3d_pipeline.training.frames import FrameReader, FrameRef, boxes_from_lidar, boxes_to_lidar
 from cm3d_pipeline.training.training_set import build_training_set
 from tests.training._data import copy_root, tiny
 
@@ -157,3 +160,25 @@ def test_a_scene_without_a_log_and_an_empty_training_set_fail(train_root: Path, 
                                                   pa.array(["object"] * gt.num_rows)), ref.scene, ref.key)
     with pytest.raises(TrainingDataError, match=r"none of the 3 frames has a box of the detector's classes"):
         build_training_set(root / "logs", root / "labels", "only_unknown", tiny())
+
+
+def test_a_log_whose_sweeps_are_its_keyframes_trains_on_each_keyframes_own_lidar(tmp_path: Path,
+                                                                               caplog: pytest.LogCaptureFixture) -> None:
+    """An extract without sweep files lists its keyframes, 0.5 s apart, as its sweeps: the reader
+    takes each keyframe's own LiDAR (time lag 0) and says so once; a log with 10 Hz sweeps
+    accumulates `data.num_sweeps` of them (lags 0, 0.1, 0.2 s)."""
+    base = SynthConfig().with_overrides(num_keyframes=3, image_width=160, image_height=90)
+    only = dataclasses.replace(base, timing=dataclasses.replace(base.timing, sweeps_per_keyframe=1, sweep_rate_hz=2.0,
+                                                                      extra_sweeps=0))
+    generate_scene(tmp_path / "keyframes-only.mcap", only, 5, "keyframes-only")
+    generate_scene(tmp_path / "swept.mcap", base, 5, "swept")
+    data = tiny().data
+    assert data.num_sweeps == 3
+    reader = FrameReader(tmp_path, data)
+    with caplog.at_level("WARNING"):
+        lags = np.unique(reader.points(FrameRef("keyframes-only", 2))[:, 4])
+        reader.points(FrameRef("keyframes-only", 1))
+    assert lags.tolist() == [0.0]
+    assert sum("lists no sweeps between its keyframes" in r.getMessage() for r in caplog.records) == 1
+    np.testing.assert_allclose(np.unique(reader.points(FrameRef("swept", 2))[:, 4]), [0.0, 0.1, 0.2], atol=1e-6)
+    reader.close()
