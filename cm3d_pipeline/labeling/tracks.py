@@ -339,12 +339,13 @@ class _Evidence:
         t = np.asarray(k.times_s)
         if len(t) < 2 or np.ptp(t) <= 0:
             return bool(own_moving.any())  # seen once: its own motion says
-        _, v = _line_fit(t, np.asarray(k.xy))
+        xy = np.asarray(k.xy)
+        _, v = _line_fit(t, xy)
         speed = float(np.hypot(*v))
         length = float(np.median([b["length"] for b in boxes]))
         if speed < self.motion.min_speed_mps or speed * float(np.ptp(t)) < max(self.config.min_travel_m, length):
             return False
-        if _median_step_speed(t, np.asarray(k.xy), v) < self.motion.min_speed_mps:
+        if _median_step_speed(t, xy, v) < self.motion.min_speed_mps:
             return False  # it jumped once (onto a neighbour) and otherwise stood still
         agrees = own_moving & _agrees(own, v)
         if len(t) == 2:  # two boxes are two objects as often as one moving: both must move by their own points
