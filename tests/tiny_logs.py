@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -12,9 +13,16 @@ from mcap.writer import Writer
 from cm3d_pipeline.boxes import boxes_table
 from cm3d_pipeline.geometry import make_transform, yaw_to_quat
 from cm3d_pipeline.sensors import CameraInfo, Lane, SceneLogWriter
+from cm3d_pipeline.synth.config import SynthConfig
 
 SWEEP_PERIOD_NS = 50_000_000
 START_NS = 1_600_000_000_000_000_000
+
+
+def keyframes_only(config: SynthConfig) -> SynthConfig:
+    """The synthetic world as an extract without sweep files comes: its only sweeps are its 2 Hz keyframes."""
+    return dataclasses.replace(config, timing=dataclasses.replace(config.timing, sweeps_per_keyframe=1, sweep_rate_hz=2.0,
+                                                                  extra_sweeps=0))
 
 
 def tiny_camera(name: str = "CAM_FRONT", yaw: float = 0.0) -> CameraInfo:

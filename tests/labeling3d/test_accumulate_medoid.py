@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -18,6 +17,7 @@ from cm3d_pipeline.sensors.reader import SceneLog
 from cm3d_pipeline.sensors.records import LidarSweep
 from cm3d_pipeline.synth.config import SynthConfig
 from cm3d_pipeline.synth.generate import generate_scene
+from tests.tiny_logs import keyframes_only
 
 T_EGO_FROM_LIDAR = make_transform(yaw_to_quat(np.pi / 2), [0.9, 0.0, 1.8])
 
@@ -52,10 +52,9 @@ def test_sweeps_older_than_the_max_lag_are_not_accumulated(synth_log, tmp_path) 
         assert sweeps_accumulated(log, default) == 3
         np.testing.assert_allclose(np.unique(keyframe_points(log, 1, default)[:, 4]), [0.0, 0.1, 0.2], atol=1e-6)
         assert sweeps_accumulated(log, SweepConfig(max_lag_s=0.15)) == 2
-    cfg = SynthConfig().with_overrides(num_keyframes=3, image_width=320, image_height=180)
-    cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, sweeps_per_keyframe=1, sweep_rate_hz=2.0, extra_sweeps=0))
-    keyframes_only = generate_scene(tmp_path / "keyframes-only.mcap", cfg, 3, "keyframes-only")
-    with SceneLog(keyframes_only) as log:
+    cfg = keyframes_only(SynthConfig().with_overrides(num_keyframes=3, image_width=320, image_height=180))
+    path = generate_scene(tmp_path / "keyframes-only.mcap", cfg, 3, "keyframes-only")
+    with SceneLog(path) as log:
         assert sweeps_accumulated(log, default) == 1
         assert np.all(keyframe_points(log, 2, default)[:, 4] == 0.0)
         wide = SweepConfig(max_lag_s=1.5)

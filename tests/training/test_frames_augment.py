@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ from cm3d_pipeline.training.dataset import TrainingDataset
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef, boxes_from_lidar, boxes_to_lidar
 from cm3d_pipeline.training.training_set import build_training_set
+from tests.tiny_logs import keyframes_only
 from tests.training._data import copy_root, tiny
 
 
@@ -168,9 +168,7 @@ def test_a_log_whose_sweeps_are_its_keyframes_trains_on_each_keyframes_own_lidar
     takes each keyframe's own LiDAR (time lag 0) and says so once; a log with 10 Hz sweeps
     accumulates `data.num_sweeps` of them (lags 0, 0.1, 0.2 s)."""
     base = SynthConfig().with_overrides(num_keyframes=3, image_width=160, image_height=90)
-    only = dataclasses.replace(base, timing=dataclasses.replace(base.timing, sweeps_per_keyframe=1, sweep_rate_hz=2.0,
-                                                                      extra_sweeps=0))
-    generate_scene(tmp_path / "keyframes-only.mcap", only, 5, "keyframes-only")
+    generate_scene(tmp_path / "keyframes-only.mcap", keyframes_only(base), 5, "keyframes-only")
     generate_scene(tmp_path / "swept.mcap", base, 5, "swept")
     data = tiny().data
     assert data.num_sweeps == 3
