@@ -7,6 +7,9 @@ memory stays near chunk_rows x N floats (RECIPES.md: 1,024 rows, 3k points ~11 m
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -51,7 +54,8 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
     # Centre before casting to float32 so global coordinates (hundreds of metres) keep cm precision.
     t = torch.from_numpy((sub - sub.mean(axis=0)).astype(np.float32))
     if len(t) <= chunk_rows:  # one block: the same cdist and sum as the loop below
-        best = int(torch.argmin(torch.cdist(t, t).sum(dim=1)))
+        with _one_thread():
+            best = int(torch.argmin(torch.cdist(t, t).sum(dim=1)))
     else:
         sums = torch.empty(len(t), dtype=torch.float32)
         for r0 in range(0, len(t), chunk_rows):
@@ -59,6 +63,25 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
             sums[r0:r0 + len(block)] = torch.cdist(block, t).sum(dim=1)
         best = int(torch.argmin(sums))
     return best if idx is None else int(idx[best])
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """Run torch ops on one thread, then restore the process's setting.
+
+    A single block (the 512-point cap of the lifting config) is 3-4x faster on one thread than on
+    two (thread wake-up costs more than the block: 512 points 0.5 against 0.75 ms alone, and 4x in
+    a labeling run, where the idle thread spins against numpy); from ~4k points two threads win.
+    """
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def medoid_index_dense(points: NDArray) -> int:
