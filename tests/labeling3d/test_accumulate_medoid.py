@@ -82,6 +82,20 @@ def test_medoid_matches_dense_reference(n: int, dim: int, chunk: int) -> None:
     assert medoid_index(pts, chunk_rows=chunk) == medoid_index_dense(pts)
 
 
+def test_medoid_leaves_the_process_thread_count_as_it_found_it() -> None:
+    """The one-block case runs on one torch thread (labeling/medoid.py) and must hand the setting back:
+    the 2D models in the same process use every thread."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        pts = np.random.default_rng(0).normal(size=(512, 3))
+        assert medoid_index(pts) == medoid_index_dense(pts) and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_medoid_of_known_set() -> None:
     pts = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]])
     assert medoid_index(pts) == 1  # sums 13, 11, 11, 27: the first minimum wins
