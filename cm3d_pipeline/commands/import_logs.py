@@ -32,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = sub.add_parser("nuscenes", help="a nuScenes dataroot or extract (one log per scene)",
                        description="Import scenes of a nuScenes dataroot, or of an extract as it comes (missing sweep "
-                                   "files and attribute/visibility/log/map tables are warnings); lanes from the map "
+                                   "files and attribute/visibility/log/map tables are warnings; a drive without "
+                                   "sample_annotation.json is imported without ground truth); lanes from the map "
                                    "expansion need nuscenes-devkit.")
     p.add_argument("src", type=Path, metavar="DATAROOT", help="folder holding <version>/, samples/, sweeps/, maps/")
     _common(p)
@@ -44,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--no-map", action="store_true", help="do not write lanes from the map expansion")
     p.add_argument("--map-margin", type=float, default=50.0, metavar="M",
                    help="keep lanes within this many metres of the scene's ego trajectory (default 50)")
+    p.add_argument("--lidar", default=None, metavar="CHANNEL",
+                   help="the LiDAR channel to read (default: LIDAR_TOP, else the sensor table's only lidar)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
         from cm3d_pipeline.importers.nuscenes import import_nuscenes
 
         results = import_nuscenes(args.src, args.out, version=args.version, scenes=args.scenes,
-                                  with_map=not args.no_map, map_margin_m=args.map_margin, overwrite=args.overwrite)
+                                  with_map=not args.no_map, map_margin_m=args.map_margin, overwrite=args.overwrite,
+                                  lidar=args.lidar)
     for result in results:
         print(result.summary())
     return 0

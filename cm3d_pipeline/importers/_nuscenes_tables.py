@@ -1,8 +1,9 @@
 """The nuScenes tables of a dataroot, read directly from their JSON files (no devkit needed).
 
 Extracts often come without some tables: `attribute`, `visibility`, `log` and `map` are optional
-here (a warning each; attributes become "", no map location means no lanes), the other nine are
-required. The devkit's derived fields are rebuilt the way `NuScenes.__make_reverse_index__`
+here (a warning each; attributes become "", no map location means no lanes). An unlabelled drive
+may also come without `sample_annotation` (one warning: no ground truth, as v1.0-test's empty
+table), and then `instance` and `category` are optional too; the other six are always required. The devkit's derived fields are rebuilt the way `NuScenes.__make_reverse_index__`
 builds them (sample_data `channel` / `sensor_modality`, a sample's keyframe `data` per channel
 and its `anns`, an annotation's `category_name`), and `box_velocity` is the devkit's formula, so
 the import equals the devkit's where both have the data (tests/importers compare them).
@@ -20,8 +21,8 @@ from cm3d_pipeline.errors import DatasetError
 
 logger = logging.getLogger(__name__)
 
-REQUIRED_TABLES = ("category", "instance", "sensor", "calibrated_sensor", "ego_pose", "scene", "sample",
-                   "sample_data", "sample_annotation")
+REQUIRED_TABLES = ("sensor", "calibrated_sensor", "ego_pose", "scene", "sample", "sample_data")
+ANNOTATION_TABLES = ("sample_annotation", "instance", "category")  # required where sample_annotation is there
 OPTIONAL_TABLES = ("attribute", "visibility", "log", "map")
 _WHAT_IS_LOST = {"attribute": "ground-truth attributes are ''", "visibility": "cm3d does not read it, nothing is lost",
                  "log": "no map location, so no lanes", "map": "cm3d does not read the map masks, nothing is lost"}
@@ -69,15 +70,22 @@ class NuScenesTables:
         self.table_root = self.dataroot / version
         if not self.table_root.is_dir():
             raise DatasetError(self.table_root, "no such nuScenes table folder (check DATAROOT and --version)")
-        for table in REQUIRED_TABLES:
-            if not (self.table_root / f"{table}.json").is_file():
+        tables = {p.name.removesuffix(".json") for p in self.table_root.glob("*.json") if p.is_file()}
+        annotated = "sample_annotation" in tables
+        required = REQUIRED_TABLES + (ANNOTATION_TABLES if annotated else ())
+        for table in required:
+            if table not in tables:
                 raise DatasetError(self.table_root / f"{table}.json", "required nuScenes table is missing")
-        self.missing = [t for t in OPTIONAL_TABLES if not (self.table_root / f"{t}.json").is_file()]
+        if not annotated:
+            logger.warning("%s: no sample_annotation.json: an unlabelled drive, imported without ground truth "
+                           "(its pseudo-labels can be made, not scored)", self.table_root)
+        self.missing = [t for t in OPTIONAL_TABLES if t not in tables]
         for table in self.missing:
             logger.warning("%s: optional nuScenes table %s.json is missing: %s", self.table_root, table, _WHAT_IS_LOST[table])
         self._rows: dict[str, list[dict]] = {}
         self._index: dict[str, dict[str, dict]] = {}
-        for table in REQUIRED_TABLES + tuple(t for t in OPTIONAL_TABLES if t not in self.missing):
+        present = tuple(t for t in ANNOTATION_TABLES + OPTIONAL_TABLES if t not in required and t in tables)
+        for table in required + present:
             self._load(table)
         self._derive()
 

@@ -3,7 +3,9 @@
 - Tables: `_nuscenes_tables.NuScenesTables`. Extracts as they come are read: the optional
   attribute, visibility, log and map tables may be missing (a warning each: attributes "", no
   lanes without the log's location), the version folder is whatever the extract has.
-- Keyframes are the samples (2 Hz); every LIDAR_TOP sweep of the scene is kept (20 Hz), each
+- LiDAR: LIDAR_TOP, or the sensor table's one other `lidar` channel (another rig; `lidar=` /
+  `--lidar` picks one of several).
+- Keyframes are the samples (2 Hz); every sweep of that LiDAR in the scene is kept (20 Hz), each
   with the ego pose at its own timestamp, for multi-sweep accumulation. Sweep files that are
   absent (extracts often ship the keyframes only) are left out with one warning that counts
   them; a keyframe's own LiDAR file must exist. A sweep must declare fileformat "pcd"
@@ -13,7 +15,8 @@
   `category_to_detection_name` (other categories are dropped and counted), `num_lidar_pts`,
   velocity by the devkit's `box_velocity` formula (NaN where it cannot estimate it, as its
   evaluation loader keeps it), the annotation's attribute ("" when none). A split without
-  annotations (v1.0-test) gets no /annotations topic.
+  annotations (v1.0-test's empty table, or an unlabelled drive with no sample_annotation.json)
+  gets no /annotations topic.
 - Lanes and lane connectors from the map expansion when maps/expansion/<location>.json exists
   (discretised with the devkit's arcline code, so lanes need nuscenes-devkit).
 """
@@ -42,13 +45,13 @@ from cm3d_pipeline.sensors.records import CameraInfo
 logger = logging.getLogger(__name__)
 
 DATASET = "nuscenes"
-LIDAR = "LIDAR_TOP"
-LIDAR_FORMAT = "pcd"  # sample_data.fileformat of LIDAR_TOP: .pcd.bin, x y z intensity ring as float32
+LIDAR = "LIDAR_TOP"  # nuScenes' one LiDAR; another rig's is read from the sensor table (lidar_channel)
+LIDAR_FORMAT = "pcd"  # sample_data.fileformat of the LiDAR: .pcd.bin, x y z intensity ring as float32
 
 
 def import_nuscenes(dataroot: str | Path, out_dir: str | Path, *, version: str | None = None,
                     scenes: Sequence[str] | None = None, with_map: bool = True, map_margin_m: float = 50.0,
-                    overwrite: bool = False) -> list[ImportResult]:
+                    overwrite: bool = False, lidar: str | None = None) -> list[ImportResult]:
     """Import scenes of a nuScenes dataroot as cm3d logs (OUT/<scene name>.mcap).
 
     Args:
@@ -59,6 +62,7 @@ def import_nuscenes(dataroot: str | Path, out_dir: str | Path, *, version: str |
         with_map: write lanes from the map expansion when present.
         map_margin_m: lanes are kept within this distance of the scene's ego trajectory box.
         overwrite: replace existing logs.
+        lidar: the LiDAR channel to read (default: `lidar_channel`'s choice).
 
     Raises:
         DatasetError: a table or file is missing or malformed, or a scene name is unknown.
@@ -66,13 +70,14 @@ def import_nuscenes(dataroot: str | Path, out_dir: str | Path, *, version: str |
     dataroot = Path(dataroot)
     tables = NuScenesTables(dataroot, version or find_version(dataroot))
     records = select_scenes(tables, scenes)
+    channel = lidar_channel(tables, lidar)
     out_dir = Path(out_dir)
     check_outputs(out_dir, [r["name"] for r in records], overwrite)
     maps = ExpansionMaps(dataroot) if with_map else None
     results = []
     for i, scene in enumerate(records):
         logger.info("nuScenes scene %d/%d: %s", i + 1, len(records), scene["name"])
-        plan = plan_scene(tables, scene, maps, map_margin_m=map_margin_m)
+        plan = plan_scene(tables, scene, maps, map_margin_m=map_margin_m, lidar=channel)
         results.append(write_scene(plan, out_dir, _read_sweep, overwrite=overwrite))
     return results
 
@@ -88,25 +93,48 @@ def select_scenes(tables: NuScenesTables, names: Sequence[str] | None) -> list[d
     return [by_name[n] for n in dict.fromkeys(names)]
 
 
+def lidar_channel(tables: NuScenesTables, wanted: str | None = None) -> str:
+    """The LiDAR channel to read: `wanted`, else LIDAR_TOP, else the sensor table's only lidar.
+
+    Raises:
+        DatasetError: `wanted` is not a lidar of the sensor table, or there is no lidar, or several
+            and none of them is LIDAR_TOP (naming them, and --lidar).
+    """
+    lidars = sorted(r["channel"] for r in tables.rows("sensor") if r.get("modality") == "lidar")
+    where = tables.table_root / "sensor.json"
+    if wanted is not None:
+        if wanted not in lidars:
+            raise DatasetError(where, f"no lidar channel {wanted!r} (lidar channels: {lidars or 'none'})")
+        return wanted
+    if LIDAR in lidars:
+        return LIDAR
+    if len(lidars) == 1:
+        logger.info("%s: LiDAR channel %s (the sensor table's only lidar)", where, lidars[0])
+        return lidars[0]
+    what = "no sensor has modality 'lidar'" if not lidars else f"several lidar channels {lidars}: pick one with --lidar"
+    raise DatasetError(where, f"cannot tell which LiDAR to read ({what})")
+
+
 # -- planning -------------------------------------------------------------------------------------
-def plan_scene(tables: NuScenesTables, scene: dict, maps: ExpansionMaps | None, *, map_margin_m: float = 50.0) -> ScenePlan:
-    """The plan of one scene (see module docstring); checks every keyframe file exists."""
+def plan_scene(tables: NuScenesTables, scene: dict, maps: ExpansionMaps | None, *, map_margin_m: float = 50.0,
+               lidar: str = LIDAR) -> ScenePlan:
+    """The plan of one scene (see module docstring) from channel `lidar`; checks every keyframe file exists."""
     listed_in = tables.table_root / "sample_data.json"
     samples = _samples(tables, scene)
     first = samples[0]
-    if LIDAR not in first["data"]:
-        raise DatasetError(listed_in, f"scene {scene['name']}: first sample has no {LIDAR} data")
-    lidar_cs = tables.get("calibrated_sensor", tables.get("sample_data", first["data"][LIDAR])["calibrated_sensor_token"])
+    if lidar not in first["data"]:
+        raise DatasetError(listed_in, f"scene {scene['name']}: first sample has no {lidar} data")
+    lidar_cs = tables.get("calibrated_sensor", tables.get("sample_data", first["data"][lidar])["calibrated_sensor_token"])
     cameras = _cameras(tables, first)
     plan = ScenePlan(name=scene["name"], dataset=DATASET, cameras=list(cameras.values()),
                      T_ego_from_lidar=make_transform(lidar_cs["rotation"], lidar_cs["translation"]),
-                     sweeps=_sweeps(tables, scene, first), images=[], keyframes=[],
+                     sweeps=_sweeps(tables, scene, first, lidar), images=[], keyframes=[],
                      description=f"{scene.get('description', '')} (nuScenes {tables.version} at {tables.dataroot})")
     annotated = len(tables.rows("sample_annotation")) > 0
     for frame, sample in enumerate(samples):
-        if LIDAR not in sample["data"]:
-            raise DatasetError(listed_in, f"scene {scene['name']}: sample {sample['token']} has no {LIDAR} keyframe data")
-        lidar_sd = tables.get("sample_data", sample["data"][LIDAR])
+        if lidar not in sample["data"]:
+            raise DatasetError(listed_in, f"scene {scene['name']}: sample {sample['token']} has no {lidar} keyframe data")
+        lidar_sd = tables.get("sample_data", sample["data"][lidar])
         camera_times: dict[str, int | None] = {cam: None for cam in cameras}
         for cam in cameras:
             if cam not in sample["data"]:
@@ -158,24 +186,24 @@ def _read_sweep(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return read_pcd_bin(path, 5, declared=f"sample_data declares fileformat {LIDAR_FORMAT!r}: 5 float32 per point")
 
 
-def _sweeps(tables: NuScenesTables, scene: dict, first_sample: dict) -> list[SweepSource]:
-    """Every LIDAR_TOP sample_data of the scene (keyframes and sweeps) whose file exists, in time order.
+def _sweeps(tables: NuScenesTables, scene: dict, first_sample: dict, lidar: str) -> list[SweepSource]:
+    """Every sample_data of channel `lidar` in the scene (keyframes and sweeps) whose file exists, in time order.
 
     A keyframe's file must exist; absent sweep files are left out with one warning for the scene.
     """
     listed_in = tables.table_root / "sample_data.json"
-    sd = tables.get("sample_data", first_sample["data"][LIDAR])
+    sd = tables.get("sample_data", first_sample["data"][lidar])
     while sd["prev"]:
         sd = tables.get("sample_data", sd["prev"])
     sweeps, calib, absent = [], sd["calibrated_sensor_token"], 0
     while True:
         if tables.get("sample", sd["sample_token"])["scene_token"] == scene["token"]:
             if sd.get("fileformat") != LIDAR_FORMAT:
-                raise DatasetError(listed_in, f"{LIDAR} sample_data {sd['token']} declares fileformat "
+                raise DatasetError(listed_in, f"{lidar} sample_data {sd['token']} declares fileformat "
                                    f"{sd.get('fileformat')!r}; only {LIDAR_FORMAT!r} (.pcd.bin, 5 float32 per point) is read")
             if sd["calibrated_sensor_token"] != calib:
                 logger.warning("scene %s: %s calibration changes at %d us; the first is used",
-                               scene["name"], LIDAR, sd["timestamp"])
+                               scene["name"], lidar, sd["timestamp"])
                 calib = sd["calibrated_sensor_token"]
             path = tables.dataroot / sd["filename"]
             if sd["is_key_frame"] or path.is_file():
@@ -187,7 +215,7 @@ def _sweeps(tables: NuScenesTables, scene: dict, first_sample: dict) -> list[Swe
         sd = tables.get("sample_data", sd["next"])
     if absent:
         logger.warning("scene %s: %d of %d %s sweep files listed in %s are absent; the log holds the other %d "
-                       "(keyframes included)", scene["name"], absent, absent + len(sweeps), LIDAR, listed_in, len(sweeps))
+                       "(keyframes included)", scene["name"], absent, absent + len(sweeps), lidar, listed_in, len(sweeps))
     return sweeps
 
 

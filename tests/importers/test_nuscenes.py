@@ -120,12 +120,61 @@ def test_missing_table_or_keyframe_lidar_file_fails_without_output(tmp_path: Pat
     keyframe_lidar.unlink()
     with pytest.raises(DatasetError, match=rf"{keyframe_lidar.name}: file listed in .*sample_data\.json is missing"):
         import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
-    (tiny.dataroot / tn.VERSION / "sample_annotation.json").unlink()
-    with pytest.raises(DatasetError, match=r"sample_annotation\.json: required nuScenes table is missing"):
+    (tiny.dataroot / tn.VERSION / "instance.json").unlink()  # annotations without their instances
+    with pytest.raises(DatasetError, match=r"instance\.json: required nuScenes table is missing"):
+        import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
+    (tiny.dataroot / tn.VERSION / "sensor.json").unlink()
+    with pytest.raises(DatasetError, match=r"sensor\.json: required nuScenes table is missing"):
         import_nuscenes(tiny.dataroot, out, version=tn.VERSION)
     with pytest.raises(DatasetError, match="no such nuScenes table folder"):
         import_nuscenes(tiny.dataroot, out, version="v1.0-trainval")
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_an_unlabelled_drive_without_annotation_tables_imports_without_ground_truth(
+        imported: dict[str, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A drive exported in the nuScenes layout before anyone labelled it has no sample_annotation,
+    instance or category table: its logs equal the labelled import's, less the annotations."""
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
+    for table in ("sample_annotation", "instance", "category"):
+        (tiny.dataroot / tn.VERSION / f"{table}.json").unlink()
+    with caplog.at_level(logging.WARNING):
+        results = import_nuscenes(tiny.dataroot, tmp_path / "out", version=tn.VERSION)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert sum("no sample_annotation.json: an unlabelled drive" in w for w in warnings) == 1, warnings
+    assert [(r.keyframes, r.images, r.boxes) for r in results] == [(3, 18, 0), (2, 12, 0)]
+    for scene in ("scene-0001", "scene-0002"):
+        with SceneLog(imported[scene]) as full, SceneLog(tmp_path / "out" / f"{scene}.mcap") as bare:
+            assert not bare.info.has_annotations
+            assert [kf.token for kf in bare.info.keyframes] == [kf.token for kf in full.info.keyframes]
+            for index in range(full.num_keyframes):
+                a, b = full.keyframe(index), bare.keyframe(index)
+                np.testing.assert_array_equal(a.sweep.points, b.sweep.points)
+                assert b.annotations is None
+
+
+def test_another_rigs_lidar_is_read_from_the_sensor_table(imported: dict[str, Path], tmp_path: Path) -> None:
+    """A rig whose LiDAR is not called LIDAR_TOP imports the same points; with several lidars and no
+    LIDAR_TOP the import asks for --lidar, naming them, and `lidar=` picks one."""
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
+    sensor_json = tiny.dataroot / tn.VERSION / "sensor.json"
+    sensors = json.loads(sensor_json.read_text())
+    for row in sensors:
+        if row["channel"] == "LIDAR_TOP":
+            row["channel"] = "LIDAR_ROOF"
+    sensor_json.write_text(json.dumps(sensors))
+    (result, _) = import_nuscenes(tiny.dataroot, tmp_path / "out", version=tn.VERSION)
+    with SceneLog(imported["scene-0001"]) as full, SceneLog(result.path) as other:
+        assert other.info.sweep_timestamps_ns == full.info.sweep_timestamps_ns
+        np.testing.assert_array_equal(other.keyframe(1).sweep.points, full.keyframe(1).sweep.points)
+    sensor_json.write_text(json.dumps(sensors + [{"token": "sensor-rear", "channel": "LIDAR_REAR", "modality": "lidar"}]))
+    with pytest.raises(DatasetError, match=r"sensor\.json: cannot tell which LiDAR to read \(several lidar channels "
+                                           r"\['LIDAR_REAR', 'LIDAR_ROOF'\]: pick one with --lidar\)"):
+        import_nuscenes(tiny.dataroot, tmp_path / "out2", version=tn.VERSION)
+    with pytest.raises(DatasetError, match=r"no lidar channel 'LIDAR_X'"):
+        import_nuscenes(tiny.dataroot, tmp_path / "out2", version=tn.VERSION, lidar="LIDAR_X")
+    (picked, _) = import_nuscenes(tiny.dataroot, tmp_path / "out2", version=tn.VERSION, lidar="LIDAR_ROOF")
+    assert picked.sweeps == result.sweeps
 
 
 def _make_extract(tiny: tn.TinyNuScenes, version: str) -> int:
