@@ -3,10 +3,11 @@
 Extracts often come without some tables: `attribute`, `visibility`, `log` and `map` are optional
 here (a warning each; attributes become "", no map location means no lanes). An unlabelled drive
 may also come without `sample_annotation` (one warning: no ground truth, as v1.0-test's empty
-table), and then `instance` and `category` are optional too; the other six are always required. The devkit's derived fields are rebuilt the way `NuScenes.__make_reverse_index__`
-builds them (sample_data `channel` / `sensor_modality`, a sample's keyframe `data` per channel
-and its `anns`, an annotation's `category_name`), and `box_velocity` is the devkit's formula, so
-the import equals the devkit's where both have the data (tests/importers compare them).
+table), and then `instance` and `category` are optional too; the other six are always required.
+The devkit's derived fields are rebuilt the way `NuScenes.__make_reverse_index__` builds them
+(sample_data `channel` / `sensor_modality`, a sample's keyframe `data` per channel and its
+`anns`, an annotation's `category_name`), and `box_velocity` is the devkit's formula, so the
+import equals the devkit's where both have the data (tests/importers compare them).
 """
 
 from __future__ import annotations
