@@ -31,6 +31,15 @@ def test_import_linter_contracts_pass() -> None:
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]  # the report says which import broke which contract
 
 
+def test_the_code_location_and_the_cli_load_without_torch() -> None:
+    """torch costs ~2.5 s of the code location's 5.5 s import, paid by the daemon, the webserver's code
+    server and every step process; only the stages that compute with it import it (medoid, training)."""
+    code = ("import sys, cm3d_pipeline.definitions, cm3d_pipeline.commands.cli; "
+            "print(sorted(m for m in ('torch', 'transformers') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "[]", done.stdout[-2000:] + done.stderr[-2000:]
+
+
 def test_the_library_contract_names_every_library_module() -> None:
     """A new top-level module of cm3d_pipeline is either library (listed, so checked) or an upper layer."""
     library = set(_contracts()[0]["source_modules"])

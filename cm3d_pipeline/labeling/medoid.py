@@ -11,7 +11,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 from cm3d_pipeline.errors import Cm3dError
@@ -42,6 +41,8 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
     Raises:
         Cm3dError: the set is empty or holds non-finite values.
     """
+    import torch  # here, not at the top: the code location (daemon, webserver, step processes) loads without it
+
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or len(pts) == 0:
         raise Cm3dError(f"medoid of an empty or non-2D point set (shape {pts.shape})")
@@ -73,6 +74,8 @@ def _one_thread() -> Iterator[None]:
     two (thread wake-up costs more than the block: 512 points 0.5 against 0.75 ms alone, and 4x in
     a labeling run, where the idle thread spins against numpy); from ~4k points two threads win.
     """
+    import torch
+
     threads = torch.get_num_threads()
     if threads == 1:
         yield
@@ -89,6 +92,8 @@ def medoid_index_dense(points: NDArray) -> int:
 
     For tests and the benchmark only: memory grows as N^2 (10k points: 400 MB).
     """
+    import torch
+
     pts = np.asarray(points, dtype=np.float64)
     t = torch.from_numpy((pts - pts.mean(axis=0)).astype(np.float32))
     return int(torch.argmin(torch.cdist(t, t).sum(dim=1)))

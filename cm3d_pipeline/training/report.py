@@ -22,7 +22,6 @@ from cm3d_pipeline.evaluation.runner import EvaluationReport
 from cm3d_pipeline.labelstore import LabelStore
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef, check_box_table
-from cm3d_pipeline.training.predict import load_detector, predict_frames
 
 
 def evaluate_checkpoint(checkpoint: str, log_dir: str, label_root: str, frames: Sequence[FrameRef], *,
@@ -33,6 +32,8 @@ def evaluate_checkpoint(checkpoint: str, log_dir: str, label_root: str, frames: 
     Raises:
         TrainingDataError: a frame has no stored ground truth (named).
     """
+    from cm3d_pipeline.training.predict import load_detector, predict_frames  # torch: loaded only to evaluate
+
     store = LabelStore(label_root)
     missing = [str(r) for r in frames if store.find(gt_asset, r.scene, r.key) is None]
     if missing:

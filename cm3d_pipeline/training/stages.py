@@ -20,9 +20,7 @@ from cm3d_pipeline.training.camera_config import CameraConfig
 from cm3d_pipeline.training.config import TrainingConfig
 from cm3d_pipeline.training.errors import TrainingDataError
 from cm3d_pipeline.training.frames import FrameReader, FrameRef
-from cm3d_pipeline.training.predict import load_detector, predict_frames
 from cm3d_pipeline.training.report import EvalModel, eval_row, evaluate_checkpoint
-from cm3d_pipeline.training.runs import train_model
 from cm3d_pipeline.training.self_training import merge_self_training_labels
 from cm3d_pipeline.training.split import SplitConfig, TrainingSplit, make_split
 
@@ -54,6 +52,8 @@ def train_stage(asset: str, partition: str | None, config: TrainingConfig, *, lo
                 nproc: int = 1, model: str = "centerpoint", camera: CameraConfig | None = None) -> dict[str, Any]:
     """Train one model of the DAG (of kind `model`; `camera` for the camera kinds) and return its record
     (with the asset and partition; `init` names the checkpoint, asset and partition it started from)."""
+    from cm3d_pipeline.training.runs import train_model  # torch: here, so that the code location loads without it
+
     run_dir, artifacts = model_dirs(label_root, asset, partition)
     record = train_model(config, log_dir=log_dir, label_root=label_root, targets=targets, frames=frames, run_dir=run_dir,
                          artifact_dir=artifacts, init=dict(init) if init else None, device=device, nproc=nproc,
@@ -64,6 +64,8 @@ def train_stage(asset: str, partition: str | None, config: TrainingConfig, *, lo
 def teacher_predictions(teacher: Mapping[str, Any], frames: Sequence[FrameRef], *, log_dir: str | Path,
                         label_root: str | Path, device: str = "cpu") -> dict[FrameRef, pa.Table]:
     """The teacher's detections per frame; `source` records the kind and checkpoint ("centerpoint@<sha256[:12]>")."""
+    from cm3d_pipeline.training.predict import load_detector, predict_frames  # torch (see train_stage)
+
     if not frames:
         return {}
     detector = load_detector(teacher["checkpoint"], device)
