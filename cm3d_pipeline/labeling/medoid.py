@@ -2,18 +2,23 @@
 
 The medoid is argmin over points x of sum over points p of ||p - x|| (METHOD.md, Cuboid). The
 full N x N distance matrix is never allocated: rows are processed `chunk_rows` at a time, so
-memory stays near chunk_rows x N floats (RECIPES.md: 1,024 rows, 3k points ~11 ms on one core).
+memory stays near chunk_rows x N floats. numpy, not torch: a labeling process (every step process
+of the multiprocess executor too) then never imports torch (~2 s each). The sums run as one float32
+matrix product per block, as torch's cdist does (512 points, the lifting config's cap, ~0.5 ms; 3k
+~13 ms), and near-ties are settled in float64, so the index is the exact medoid's.
 """
 
 from __future__ import annotations
-
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cm3d_pipeline.errors import Cm3dError
+
+
+# float32 sums of a few hundred distances are good to ~1e-6 of their size; candidates within 1e-4 of the
+# least are re-summed in float64
+NEAR_TIE_RELATIVE = 1e-4
 
 
 def subsample_indices(num_points: int, max_points: int, *, seed: int = 0) -> NDArray:
@@ -41,8 +46,6 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
     Raises:
         Cm3dError: the set is empty or holds non-finite values.
     """
-    import torch  # here, not at the top: the code location (daemon, webserver, step processes) loads without it
-
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or len(pts) == 0:
         raise Cm3dError(f"medoid of an empty or non-2D point set (shape {pts.shape})")
@@ -53,38 +56,31 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
     idx = subsample_indices(len(pts), max_points, seed=seed) if max_points and len(pts) > max_points else None
     sub = pts if idx is None else pts[idx]
     # Centre before casting to float32 so global coordinates (hundreds of metres) keep cm precision.
-    t = torch.from_numpy((sub - sub.mean(axis=0)).astype(np.float32))
-    if len(t) <= chunk_rows:  # one block: the same cdist and sum as the loop below
-        with _one_thread():
-            best = int(torch.argmin(torch.cdist(t, t).sum(dim=1)))
-    else:
-        sums = torch.empty(len(t), dtype=torch.float32)
-        for r0 in range(0, len(t), chunk_rows):
-            block = t[r0:r0 + chunk_rows]
-            sums[r0:r0 + len(block)] = torch.cdist(block, t).sum(dim=1)
-        best = int(torch.argmin(sums))
+    centred = (sub - sub.mean(axis=0)).astype(np.float32)
+    sums = np.concatenate([_distance_sums(centred[r0:r0 + chunk_rows], centred) for r0 in range(0, len(centred), chunk_rows)])
+    best = _exact_among_near_ties(sub, sums)
     return best if idx is None else int(idx[best])
 
 
-@contextmanager
-def _one_thread() -> Iterator[None]:
-    """Run torch ops on one thread, then restore the process's setting.
+def _distance_sums(rows: NDArray, points: NDArray) -> NDArray:
+    """Sum of Euclidean distances from each row to every point, through |a|^2 + |b|^2 - 2 a.b (one
+    float32 matrix product, as torch's cdist does past 25 rows); rounding can only drive a tiny
+    squared distance below zero, so it is clipped there."""
+    squared = rows @ (-2.0 * points.T)
+    squared += np.einsum("ij,ij->i", rows, rows)[:, None]
+    squared += np.einsum("ij,ij->i", points, points)[None, :]
+    np.maximum(squared, 0.0, out=squared)
+    return np.sqrt(squared, out=squared).sum(axis=1)
 
-    A single block (the 512-point cap of the lifting config) is 3-4x faster on one thread than on
-    two (thread wake-up costs more than the block: 512 points 0.5 against 0.75 ms alone, and 4x in
-    a labeling run, where the idle thread spins against numpy); from ~4k points two threads win.
-    """
-    import torch
 
-    threads = torch.get_num_threads()
-    if threads == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
+def _exact_among_near_ties(points: NDArray, sums: NDArray) -> int:
+    """The float64 argmin among the candidates whose float32 sum is within rounding of the least, so
+    the answer is the exact medoid (lowest index on a tie) whatever order the float32 sums ran in."""
+    near = np.flatnonzero(sums <= sums.min() * (1.0 + NEAR_TIE_RELATIVE))
+    if len(near) == 1:
+        return int(near[0])
+    exact = np.linalg.norm(points[near][:, None, :] - points[None, :, :], axis=2).sum(axis=1)
+    return int(near[np.argmin(exact)])
 
 
 def medoid_index_dense(points: NDArray) -> int:

@@ -82,18 +82,22 @@ def test_medoid_matches_dense_reference(n: int, dim: int, chunk: int) -> None:
     assert medoid_index(pts, chunk_rows=chunk) == medoid_index_dense(pts)
 
 
-def test_medoid_leaves_the_process_thread_count_as_it_found_it() -> None:
-    """The one-block case runs on one torch thread (labeling/medoid.py) and must hand the setting back:
-    the 2D models in the same process use every thread."""
-    import torch
+def test_near_ties_are_settled_in_float64() -> None:
+    """Points on a ring are (nearly) tied: the float32 sums alone pick another point for most rings, the
+    medoid is the float64 one's (as SciPy's cdist has it)."""
+    from scipy.spatial.distance import cdist
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        pts = np.random.default_rng(0).normal(size=(512, 3))
-        assert medoid_index(pts) == medoid_index_dense(pts) and torch.get_num_threads() == 2
-    finally:
-        torch.set_num_threads(before)
+    from cm3d_pipeline.labeling.medoid import _distance_sums
+
+    float32_differs = 0
+    for angle in np.linspace(0.0, 1.0, 25):
+        turns = angle + np.arange(8) * 2 * np.pi / 8
+        ring = np.c_[1.7 * np.cos(turns) + 300.3, 1.7 * np.sin(turns) + 200.7, np.full(8, 1.1)]
+        exact = int(np.argmin(cdist(ring, ring).sum(axis=1)))
+        assert medoid_index(ring) == exact
+        centred = (ring - ring.mean(axis=0)).astype(np.float32)
+        float32_differs += int(np.argmin(_distance_sums(centred, centred))) != exact
+    assert float32_differs >= 10
 
 
 def test_medoid_of_known_set() -> None:
