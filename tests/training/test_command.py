@@ -21,10 +21,11 @@ SMALL_RANGE = "grid.point_range_m=[-25.6,-25.6,-5,25.6,25.6,3]"
 
 @pytest.fixture(scope="module")
 def trained(train_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny detector trained on the fixture's 6 ground-truth frames (25 m range, 40 epochs x 6 steps, ~35 s)."""
+    """A tiny detector trained on the fixture's 6 ground-truth frames (25 m range, 24 epochs x 6 steps at lr 5e-3, ~20 s:
+    40 epochs at the preset's 1e-3 learned no better, 0.439 mAP)."""
     run = tmp_path_factory.mktemp("run")
     code = cli.main(["train", "--logs", str(train_root / "logs"), "--labels", str(train_root / "labels"), "--targets",
-                     "ground_truth_boxes", "--preset", "tiny", "--epochs", "40", "--batch-size", "1",
+                     "ground_truth_boxes", "--preset", "tiny", "--epochs", "24", "--lr", "5e-3", "--batch-size", "1",
                      "--set", SMALL_RANGE, "--out", str(run)])
     assert code == 0
     return run
@@ -33,7 +34,7 @@ def trained(train_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_train_writes_checkpoint_and_summary(trained: Path) -> None:
     summary = json.loads((trained / "train.json").read_text())
     assert (trained / "checkpoint.pt").is_file() and summary["finished"]
-    assert summary["preset"] == "tiny" and summary["num_frames"] == 6 and len(summary["epochs"]) == 40
+    assert summary["preset"] == "tiny" and summary["num_frames"] == 6 and len(summary["epochs"]) == 24
     assert summary["config"]["augment"]["copy_paste"] is True  # auto: every target box is ground truth
     assert summary["targets"]["asset"] == "ground_truth_boxes" and summary["targets"]["boxes_used"] > 50
     assert summary["epochs"][-1]["loss"] < 0.2 * summary["epochs"][0]["loss"]
@@ -56,7 +57,8 @@ def test_predictions_cover_every_keyframe_and_evaluate(train_root: Path, trained
     assert max(len(v) for v in doc["results"].values()) <= 83
     assert cli.main(["eval", "--gt", str(gt), "--pred", str(pred), "--max-range", "25", "--out", str(metrics)]) == 0
     result = json.loads(metrics.read_text())
-    # history: 0.4745 when written (tiny preset, seed 0, 6 frames x 40 epochs, torch 2.13 CPU)
+    # history: 0.4745 when written (tiny preset, seed 0, 6 frames x 40 epochs at 1e-3, torch 2.13 CPU); 0.466 at 24 epochs
+    # at 5e-3 (0.339 at 20)
     assert result["mAP"] >= 0.35
     assert result["per_class_AP"]["truck"]["2.0"] > 0.8
     # one scene at a time gives the same sample tokens as that scene's export
@@ -71,17 +73,19 @@ def _cm3d(*args: str) -> subprocess.CompletedProcess:
                           env=dict(os.environ, PYTHONPATH=str(REPO)))
 
 
-def test_bad_input_fails_with_one_line_naming_the_problem(train_root: Path, tmp_path: Path) -> None:
+def test_bad_input_fails_with_one_line_naming_the_problem(train_root: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
     base = ["train", "--logs", str(train_root / "logs"), "--labels", str(train_root / "labels"), "--preset", "tiny",
             "--out", str(tmp_path / "run")]
-    r = _cm3d(*base, "--targets", "fused_pseudo_labels")
+    r = _cm3d(*base, "--targets", "fused_pseudo_labels")  # as a user sees it: exit status and stderr of the command
     assert r.returncode == 2 and "target asset 'fused_pseudo_labels': nothing stored" in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = _cm3d(*base, "--targets", "ground_truth_boxes", "--set", "optim.epochs=0")
-    assert r.returncode == 2 and "optim.epochs=0: must be >= 1" in r.stderr
-    r = _cm3d(*base, "--targets", "ground_truth_boxes", "--init", str(tmp_path / "missing.pt"))
-    assert r.returncode == 2 and "missing.pt: no such file" in r.stderr
-    r = _cm3d("predict", "--checkpoint", str(train_root / "logs" / "synth-0000.mcap"), "--logs", str(train_root / "logs"),
-              "--out", str(tmp_path / "p.json"))
-    assert r.returncode == 2 and "synth-0000.mcap: cannot be read" in r.stderr
+    # the rest in this process (the same main; an interpreter start each saved)
+    for argv, message in ((base + ["--targets", "ground_truth_boxes", "--set", "optim.epochs=0"], "optim.epochs=0: must be >= 1"),
+                          (base + ["--targets", "ground_truth_boxes", "--init", str(tmp_path / "missing.pt")], "missing.pt: no such file"),
+                          (["predict", "--checkpoint", str(train_root / "logs" / "synth-0000.mcap"), "--logs", str(train_root / "logs"),
+                            "--out", str(tmp_path / "p.json")], "synth-0000.mcap: cannot be read")):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run").exists() and not (tmp_path / "p.json").exists()

@@ -175,9 +175,7 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(train_root: Path, tmp_
 def test_two_gloo_processes_follow_the_single_process_loss_curve(train_root: Path, tmp_path: Path) -> None:
     extra = ["--epochs", "2", "--lr", "3e-4", "--copy-paste", "off"]
     _train_here(train_root, tmp_path / "one", *extra)
-    two = subprocess.run(_train_cmd(train_root, tmp_path / "two", *extra, "--nproc", "2"), env=_env(),
-                         capture_output=True, text=True)
-    assert two.returncode == 0, two.stderr[-2000:]
+    _train_here(train_root, tmp_path / "two", *extra, "--nproc", "2")  # this process launches torchrun, as `cm3d train` does
     one_run = json.loads((tmp_path / "one" / "train.json").read_text())
     two_run = json.loads((tmp_path / "two" / "train.json").read_text())
     assert two_run["world_size"] == 2 and one_run["world_size"] == 1
