@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
 from cm3d_pipeline.atomic import atomic_write_json
 from cm3d_pipeline.boxes import with_columns
@@ -145,6 +144,8 @@ def match_bev(boxes_a: pa.Table, boxes_b: pa.Table, min_iou: float) -> tuple[NDA
     """Hungarian one-to-one matching on rotated BEV IoU; pairs (K, 2) rows of a and b, IoUs (K,)."""
     if boxes_a.num_rows == 0 or boxes_b.num_rows == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
+    from scipy.optimize import linear_sum_assignment  # here: scipy.optimize is 0.6 s of the code location's load
+
     iou = bev_iou_matrix(_bev(boxes_a), _bev(boxes_b))
     ra, rb = linear_sum_assignment(-iou)
     ok = iou[ra, rb] >= min_iou
