@@ -77,7 +77,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
     `--dist loadfile` hands each worker the next whole file as it frees up; starting with the long
     files (longest processing time first) keeps both workers busy to the end instead of leaving one
-    on the last long file while the other idles.
+    on the last long file while the other idles. xdist keeps this order only with
+    `--no-loadscope-reorder` (pyproject.toml); by default it hands out files by their number of tests.
     """
     measured = json.loads(FILE_DURATIONS.read_text()) if FILE_DURATIONS.is_file() else {}
     guessed: dict[str, float] = {}
