@@ -58,7 +58,7 @@ def medoid_index(points: NDArray, *, chunk_rows: int = 1024, max_points: int | N
     # Centre before casting to float32 so global coordinates (hundreds of metres) keep cm precision.
     centred = (sub - sub.mean(axis=0)).astype(np.float32)
     sums = np.concatenate([_distance_sums(centred[r0:r0 + chunk_rows], centred) for r0 in range(0, len(centred), chunk_rows)])
-    best = _exact_among_near_ties(sub, sums)
+    best = _exact_among_near_ties(sub, sums, max(1, chunk_rows // 8))
     return best if idx is None else int(idx[best])
 
 
@@ -73,13 +73,17 @@ def _distance_sums(rows: NDArray, points: NDArray) -> NDArray:
     return np.sqrt(squared, out=squared).sum(axis=1)
 
 
-def _exact_among_near_ties(points: NDArray, sums: NDArray) -> int:
+def _exact_among_near_ties(points: NDArray, sums: NDArray, chunk_rows: int) -> int:
     """The float64 argmin among the candidates whose float32 sum is within rounding of the least, so
-    the answer is the exact medoid (lowest index on a tie) whatever order the float32 sums ran in."""
+    the answer is the exact medoid (lowest index on a tie) whatever order the float32 sums ran in.
+
+    `chunk_rows` candidates at a time (chunk_rows x N x 3 doubles): a degenerate set, all of it one
+    point, makes every point a candidate."""
     near = np.flatnonzero(sums <= sums.min() * (1.0 + NEAR_TIE_RELATIVE))
     if len(near) == 1:
         return int(near[0])
-    exact = np.linalg.norm(points[near][:, None, :] - points[None, :, :], axis=2).sum(axis=1)
+    exact = np.concatenate([np.linalg.norm(points[near[r0:r0 + chunk_rows], None, :] - points[None, :, :], axis=2).sum(axis=1)
+                            for r0 in range(0, len(near), chunk_rows)])
     return int(near[np.argmin(exact)])
 
 

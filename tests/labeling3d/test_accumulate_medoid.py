@@ -98,6 +98,8 @@ def test_near_ties_are_settled_in_float64() -> None:
         centred = (ring - ring.mean(axis=0)).astype(np.float32)
         float32_differs += int(np.argmin(_distance_sums(centred, centred))) != exact
     assert float32_differs >= 10
+    # one point many times over: every point a candidate, settled block by block, the first one wins
+    assert medoid_index(np.tile([[300.3, 200.7, 1.1]], (5000, 1)), chunk_rows=64) == 0
 
 
 def test_medoid_of_known_set() -> None:
