@@ -35,11 +35,12 @@ def test_the_code_location_and_the_cli_load_without_torch() -> None:
     """torch costs ~2.5 s of the code location's 5.5 s import, paid by the daemon, the webserver's code
     server and every step process; only the stages that compute with it import it (training, the
     transformers models), so a labeling step (here its medoid, once torch's) never does. scipy.optimize
-    (0.6 s) is the fusion's Hungarian matching's alone."""
+    (0.6 s) is the fusion's Hungarian matching's alone, scipy.spatial (~0.4 s) the evaluator's and the
+    lane index's k-d trees'."""
     code = ("import sys, numpy, cm3d_pipeline.definitions, cm3d_pipeline.commands.cli; "
             "from cm3d_pipeline.labeling.medoid import medoid_index; "
             "medoid_index(numpy.random.default_rng(0).normal(size=(600, 3)), max_points=512); "
-            "print(sorted(m for m in ('torch', 'transformers', 'scipy.optimize') if m in sys.modules))")
+            "print(sorted(m for m in ('torch', 'transformers', 'scipy.optimize', 'scipy.spatial') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "[]", done.stdout[-2000:] + done.stderr[-2000:]
 

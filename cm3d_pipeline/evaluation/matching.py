@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 
 def score_order(scores: NDArray[np.float64]) -> NDArray[np.int64]:
@@ -70,6 +69,8 @@ def neighbour_pairs(
     pred_pts = np.column_stack([pred_xy[pred_rows], pred_group[pred_rows] * spacing])
     gt_pts = np.column_stack([gt_xy, gt_group * spacing])
     margin = radius * (1 + 1e-9) + 1e-6  # the tree's own rounding must not lose a pair
+    from scipy.spatial import cKDTree  # here: scipy.spatial is ~0.25 s of the code location's load
+
     pairs = cKDTree(pred_pts).sparse_distance_matrix(cKDTree(gt_pts), margin, output_type="ndarray")
     pred_index = pred_rows[pairs["i"].astype(np.int64)]
     gt_index = pairs["j"].astype(np.int64)

@@ -13,7 +13,6 @@ from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from cm3d_pipeline.sensors.records import Lane
 
@@ -67,6 +66,8 @@ class LaneIndex:
         self.poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
         self.pose_lane = np.asarray(pose_lane, dtype=np.int64)
         self.lane_ids = tuple(lane_ids)
+        from scipy.spatial import cKDTree  # here: scipy.spatial is ~0.25 s of the code location's load
+
         self._tree = cKDTree(self.poses[:, :2]) if len(self.poses) else None
 
     @classmethod
