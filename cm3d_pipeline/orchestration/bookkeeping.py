@@ -24,12 +24,14 @@ front of Postgres for those (docs/deploy.md). Dagster's SQLite event log does th
 more cost: a new SQLAlchemy engine, connection and close for every query, on the index database
 and on each run's own database (3,400 per 40-keyframe scene, ~30 % of a SQLite run's wall time
 here); `pooled_connections` keeps one engine per database file for that instance instead
-(`_SqliteEngines`).
+(`_SqliteEngines`), and a new run's database is a copy of an empty initialised one instead of
+being created and stamped by alembic again (~60 ms per run).
 """
 
 from __future__ import annotations
 
 import os
+import tempfile
 import threading
 import weakref
 from collections import OrderedDict
@@ -39,6 +41,7 @@ from typing import Any
 
 import dagster as dg
 from sqlalchemy import create_engine
+from sqlalchemy.pool import NullPool
 from sqlalchemy.engine import Connection, Engine
 
 PLANNED_SUBSET_ENV = "DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS"
@@ -90,9 +93,10 @@ class _SqliteEngines:
     cached engine: the storage's lock held, the shard initialised once (again after `wipe` or
     `upgrade` reset that record, or when its file was deleted), one transaction per call. The
     index engine stays; the SQLITE_RUN_ENGINES most recent run databases stay open. The
-    storage's `dispose` disposes them. Its `has_table` (asked before every dynamic-partition
-    query, with an engine of its own each time) answers from the index engine, remembering the
-    tables it found until the index database is initialised again.
+    storage's `dispose` disposes them. A new run's database starts as a copy of an initialised empty
+    one (`_copy_empty_run_database`) instead of being created and stamped again. Its `has_table`
+    (asked before every dynamic-partition query, with an engine of its own each time) answers from
+    the index engine, remembering the tables it found until the index database is initialised again.
     """
 
     def __init__(self, storage: Any) -> None:
@@ -100,6 +104,7 @@ class _SqliteEngines:
         self.engines: "OrderedDict[str, Engine]" = OrderedDict()
         self.tables: set[str] = set()
         self.lock = threading.RLock()  # initialising a database may ask has_table
+        self.empty_run_database: bytes | None = None  # an initialised run database's bytes, made once
 
     def install(self) -> None:
         original_dispose = self.storage.dispose
@@ -132,9 +137,13 @@ class _SqliteEngines:
         if engine is None and shard == SQLITE_INDEX_SHARD:
             self.tables.clear()
         if engine is None:
+            fresh = shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard))
+            if fresh and shard != SQLITE_INDEX_SHARD and self._copy_empty_run_database(shard):
+                storage._initialized_dbs.add(shard)
+                fresh = False
             engine = create_engine(storage.conn_string_for_shard(shard), pool_size=1, max_overflow=POOL_OVERFLOW,
                                    connect_args={"timeout": SQLITE_BUSY_TIMEOUT_S})
-            if shard not in storage._initialized_dbs or not os.path.exists(storage.path_for_shard(shard)):
+            if fresh:
                 storage._initdb(engine)
                 storage._initialized_dbs.add(shard)
             self.engines[shard] = engine
@@ -143,6 +152,33 @@ class _SqliteEngines:
         for old in runs[:-SQLITE_RUN_ENGINES]:
             self.engines.pop(old).dispose()
         return engine
+
+    def _copy_empty_run_database(self, shard: str) -> bool:
+        """Create a new run's database file as a copy of an empty, initialised one; False when the
+        file exists already (another process made it: `_initdb` checks it as before).
+
+        `_initdb` creates the tables and stamps the schema revision with alembic, ~60 ms per run
+        here; the copy is the same bytes (the tables, the revision, WAL mode) in ~0.1 ms.
+        """
+        if self.empty_run_database is None:
+            with tempfile.TemporaryDirectory(prefix="cm3d-run-db-") as folder:
+                path = os.path.join(folder, "run.db")
+                engine = create_engine(f"sqlite:///{path}", poolclass=NullPool)
+                self.storage._initdb(engine)
+                engine.dispose()  # the last connection closed: the WAL is checkpointed into the file
+                with open(path, "rb") as f:
+                    self.empty_run_database = f.read()
+        final = self.storage.path_for_shard(shard)
+        partial = os.path.join(os.path.dirname(final), f".{os.path.basename(final)}.{os.getpid()}.partial")
+        with open(partial, "wb") as f:
+            f.write(self.empty_run_database)
+        try:
+            os.link(partial, final)  # never replaces a database another process created meanwhile
+        except OSError:  # it exists, or this file system has no hard links: `_initdb` as before
+            return False
+        finally:
+            os.unlink(partial)
+        return True
 
     @contextmanager
     def connect(self, shard: str) -> Iterator[Connection]:

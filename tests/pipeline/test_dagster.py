@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -354,6 +355,16 @@ def test_the_sqlite_event_log_bookkeeping_replaces_is_where_it_says() -> None:
     assert all(callable(getattr(cls, name, None)) for name in ("_connect", "has_table", "dispose", "_initdb", "path_for_shard"))
 
 
+def _sqlite_schema(path: str) -> dict:
+    """A SQLite database's tables and indexes, alembic revision and journal mode."""
+    import sqlite3
+
+    with contextlib.closing(sqlite3.connect(path)) as conn:
+        return {"objects": sorted(conn.execute("SELECT type, name, sql FROM sqlite_master").fetchall(), key=str),
+                "revision": conn.execute("SELECT version_num FROM alembic_version").fetchall(),
+                "journal_mode": conn.execute("PRAGMA journal_mode").fetchone()[0]}
+
+
 def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Path, tmp_path: Path, monkeypatch) -> None:
     """cm3d's local runs keep one engine per SQLite database (bookkeeping._SqliteEngines): the same
     events and materializations as Dagster's engine-per-query storage, a bounded number of open
@@ -364,7 +375,7 @@ def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Pa
     real = bookkeeping.create_engine
     monkeypatch.setattr(bookkeeping, "create_engine", lambda url, **kw: created.append(str(url)) or real(url, **kw))
     monkeypatch.setattr(bookkeeping, "SQLITE_RUN_ENGINES", 2)
-    counts = {}
+    counts, schemas = {}, {}
     for pooled in (False, True):
         home = tmp_path / f"home-{pooled}"
         home.mkdir()
@@ -376,6 +387,7 @@ def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Pa
             results = run_scenes(inst, logs, tmp_path / f"labels-{pooled}", scenes=["tiny-b"], log_level="CRITICAL")
             events = inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10_000)
             counts[pooled] = (len(results), sorted((e.asset_key.to_user_string(), e.partition_key) for e in events))
+            schemas[pooled] = _sqlite_schema(inst.event_log_storage.path_for_shard(results[0].run_ids[-1]))
             if pooled:
                 engines = inst.event_log_storage._connect.__self__.engines
                 assert len(engines) <= 1 + 2 and "index" in engines
@@ -385,5 +397,7 @@ def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Pa
                 again = inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10_000)
                 assert {e.partition_key for e in again if e.asset_key.to_user_string() == "lidar_sweeps"} == {"000|tiny-a", "001|tiny-a", "002|tiny-a"}
     assert counts[True] == counts[False] and len(counts[True][1]) > 15
+    # a run database copied from the empty one is the one Dagster creates: tables, indexes, revision, WAL
+    assert schemas[True] == schemas[False] and schemas[True]["journal_mode"] == "wal" and schemas[True]["revision"]
     # one engine per database file and wipe, not one per query: a handful, against thousands of queries
     assert 0 < len(created) < 40
