@@ -70,7 +70,7 @@ def test_cm3d_materialize_runs_a_mixed_selection_per_scene(logs: Path, tmp_path:
     assert LabelStore(tmp_path / "labels").frames("fused_pseudo_labels", "synth-0000") == ["000", "001"]
 
 
-def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp_path: Path) -> None:
+def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp_path: Path, monkeypatch, capsys) -> None:
     """One instance, one label root: after `cm3d label --labels Y`, `dagster asset materialize` on the same
     instance reads Y with no CM3D_* variable set, and a second root on that instance is refused in one line."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("CM3D_")}
@@ -91,8 +91,6 @@ def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp
     assert noise == [], noise
     assert len(text.splitlines()) < 15
     assert "enabled: false" in (tmp_path / "dagster" / "dagster.yaml").read_text()  # telemetry off in a new home
-    bad = run("cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--scenes", "nope")
-    assert bad.returncode == 2 and "scenes ['nope'] have no log" in bad.stderr and len(bad.stderr.splitlines()) == 1
     in_process = tmp_path / "in_process.yaml"
     in_process.write_text("execution:\n  config:\n    in_process: {}\n")
     again = run("dagster", "asset", "materialize", "-m", "cm3d_pipeline.definitions", "-c", str(in_process),
@@ -100,6 +98,18 @@ def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp
     assert again.returncode == 0, again.stderr[-3000:]
     assert LabelStore(labels).find("camera_masks", "synth-0000", "001") is not None
     assert not (tmp_path / "home" / ".cm3d" / "labels").exists()
-    other = run("cm3d_pipeline.commands.cli", "label", "--logs", str(logs), "--labels", str(tmp_path / "other"), "--detector", "oracle")
-    assert other.returncode == 2 and len(other.stderr.strip().splitlines()) == 1, other.stderr[-2000:]
-    assert str(labels) in other.stderr and str(tmp_path / "other") in other.stderr and "DAGSTER_HOME" in other.stderr
+    # bad input in this process, with the same environment (no interpreter start for a one-line refusal)
+    from cm3d_pipeline.commands import cli
+
+    for key in [k for k in os.environ if k.startswith("CM3D_") or k == "DAGSTER_HOME"]:
+        monkeypatch.delenv(key)
+    for key in ("HOME", "DAGSTER_HOME"):
+        monkeypatch.setenv(key, env[key])
+    capsys.readouterr()
+    assert cli.main(["label", "--logs", str(logs), "--scenes", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "scenes ['nope'] have no log" in err and len(err.strip().splitlines()) == 1
+    assert cli.main(["label", "--logs", str(logs), "--labels", str(tmp_path / "other"), "--detector", "oracle"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err[-2000:]
+    assert str(labels) in err and str(tmp_path / "other") in err and "DAGSTER_HOME" in err
