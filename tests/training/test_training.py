@@ -162,7 +162,7 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(train_root: Path, tmp_
     proc.wait()
     done = json.loads(summary.read_text())["epochs_done"]
     assert 1 <= done < 4, "the run must be killed mid-way for this test to mean anything"
-    subprocess.run(_train_cmd(train_root, crashed, *extra), check=True, env=_env(), capture_output=True)
+    _train_here(train_root, crashed, *extra)  # the same command resumes it (in this process, as the reference run)
     resumed = json.loads(summary.read_text())
     assert resumed["resumed_at"] == [done] and resumed["finished"]
     a = read_checkpoint(tmp_path / "whole" / "checkpoint.pt")["model"]
