@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from cm3d_pipeline.commands import cli
 from cm3d_pipeline.labelstore import LabelStore, LabelStoreError
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -129,19 +130,15 @@ def test_two_scene_runs_at_once_on_the_multiprocess_executor_over_the_bucket(lab
 def test_cm3d_eval_and_export_work_on_the_bucket(labeled: dict) -> None:
     scene = SCENES[0]
     metrics_url = f"{EXPORTS}/{scene}_metrics.json"
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "eval", "--gt", f"{EXPORTS}/{scene}_gt.json",
-                           "--pred", f"{EXPORTS}/{scene}_results.json", "--out", metrics_url],
-                          env=labeled["env"], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
-    assert done.returncode == 0, done.stderr[-2000:]
+    # in this process: the bucket's AWS_* variables are in its environment (s3_env)
+    assert cli.main(["eval", "--gt", f"{EXPORTS}/{scene}_gt.json", "--pred", f"{EXPORTS}/{scene}_results.json",
+                     "--out", metrics_url]) == 0
     written = json.loads(_fs().cat_file(metrics_url.removeprefix("s3://")))
     # The exported files score what the pipeline's own evaluation stored for the scene.
     assert written["mAP"] == pytest.approx(LabelStore(LABELS).read("pseudo_label_eval", scene)["mAP"], abs=1e-9)
 
     out = f"s3://{BUCKET}/drives/export-again"
-    done = subprocess.run([sys.executable, "-m", "cm3d_pipeline.commands.cli", "export", "--format", "nuscenes", "--labels", LABELS,
-                           "--logs", LOGS, "--out", out, "--scenes", scene],
-                          env=labeled["env"], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
-    assert done.returncode == 0, done.stderr[-2000:]
+    assert cli.main(["export", "--format", "nuscenes", "--labels", LABELS, "--logs", LOGS, "--out", out, "--scenes", scene]) == 0
     again = json.loads(_fs().cat_file(f"{out}/{scene}_results.json".removeprefix("s3://")))
     first = json.loads(_fs().cat_file(f"{EXPORTS}/{scene}_results.json".removeprefix("s3://")))
     assert again["results"] == first["results"]
