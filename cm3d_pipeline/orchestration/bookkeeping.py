@@ -41,8 +41,8 @@ from typing import Any
 
 import dagster as dg
 from sqlalchemy import create_engine
-from sqlalchemy.pool import NullPool
 from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.pool import NullPool
 
 PLANNED_SUBSET_ENV = "DAGSTER_EMIT_PARTITION_SUBSET_IN_PLANNED_EVENTS"
 EVENT_BATCH_ENV = "DAGSTER_EVENT_BATCH_SIZE"
