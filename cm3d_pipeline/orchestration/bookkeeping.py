@@ -160,6 +160,9 @@ class _SqliteEngines:
         `_initdb` creates the tables and stamps the schema revision with alembic, ~60 ms per run
         here; the copy is the same bytes (the tables, the revision, WAL mode) in ~0.1 ms.
         """
+        final = self.storage.path_for_shard(shard)
+        if os.path.exists(final):  # a run another process made (read here): nothing to write
+            return False
         if self.empty_run_database is None:
             with tempfile.TemporaryDirectory(prefix="cm3d-run-db-") as folder:
                 path = os.path.join(folder, "run.db")
@@ -168,7 +171,6 @@ class _SqliteEngines:
                 engine.dispose()  # the last connection closed: the WAL is checkpointed into the file
                 with open(path, "rb") as f:
                     self.empty_run_database = f.read()
-        final = self.storage.path_for_shard(shard)
         partial = os.path.join(os.path.dirname(final), f".{os.path.basename(final)}.{os.getpid()}.partial")
         with open(partial, "wb") as f:
             f.write(self.empty_run_database)
