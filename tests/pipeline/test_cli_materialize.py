@@ -101,7 +101,7 @@ def test_cm3d_label_records_its_label_root_for_the_code_location(logs: Path, tmp
     # bad input in this process, with the same environment (no interpreter start for a one-line refusal)
     from cm3d_pipeline.commands import cli
 
-    for key in [k for k in os.environ if k.startswith("CM3D_") or k == "DAGSTER_HOME"]:
+    for key in [k for k in os.environ if k.startswith("CM3D_")]:
         monkeypatch.delenv(key)
     for key in ("HOME", "DAGSTER_HOME"):
         monkeypatch.setenv(key, env[key])
