@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from assets.partitions import FRAMES, SCENES, register_scene_partitions
     from assets.run_order import frames_target, scene_target
     from cm3d_pipeline.orchestration import definitions as d
-    from cm3d_pipeline.orchestration.local_runs import materialize_selection, quiet_run_config
+    from cm3d_pipeline.orchestration.local_runs import LocalRunner, quiet_run_config
     from cm3d_pipeline.orchestration.quiet import instance_home
     from cm3d_pipeline.scenes import select_scenes
     from cm3d_pipeline.sensors.reader import SceneLog
@@ -55,11 +55,12 @@ def run(args: argparse.Namespace) -> int:
     quiet = quiet_run_config("DEBUG" if args.verbose else "WARNING")
     with dg.DagsterInstance.get() as instance:  # disposed on return: no storage work left at exit
         register_scene_partitions(instance, counts)
+        runner = LocalRunner(instance, resources)
         for scene in scenes:
             if scene_level:  # as the ingest and rollup steps address a scene, then as the frames step (assets.run_order)
-                materialize_selection(instance, scene_level, resources, run_config=quiet, **scene_target(scene))
+                runner.materialize(scene_level, run_config=quiet, **scene_target(scene))
             if per_frame:
-                materialize_selection(instance, per_frame, resources, run_config=quiet, **frames_target(scene, counts[scene]))
+                runner.materialize(per_frame, run_config=quiet, **frames_target(scene, counts[scene]))
             print(f"{scene}: materialized {', '.join(a.key.path[-1] for a in scene_level + per_frame) or 'nothing'} "
                   f"over {counts[scene]} keyframes")
     if others:

@@ -25,7 +25,18 @@ more cost: a new SQLAlchemy engine, connection and close for every query, on the
 and on each run's own database (3,400 per 40-keyframe scene, ~30 % of a SQLite run's wall time
 here); `pooled_connections` keeps one engine per database file for that instance instead
 (`_SqliteEngines`), and a new run's database is a copy of an empty initialised one instead of
-being created and stamped by alembic again (~60 ms per run).
+being created and stamped by alembic again (~60 ms per run). On both backends the storages ask
+the database's catalogue whether a table or column exists before many ordinary queries (before
+every dynamic-partition lookup, every asset-record read, every run-stats query: ~700 catalogue
+queries per 40-keyframe scene, ~0.9 s of it on Postgres); `pooled_connections` remembers the
+answers that were yes (`_remember_schema`), since migrations only add tables and columns.
+
+Within one of cm3d's local runs, Dagster asks the event log whether a scene or frame partition
+exists ~300 times per 40-keyframe run and lists a dimension's partitions ~250 times (to resolve
+each step's partition range, its inputs' ranges and its checks' keys), one query each;
+`partitions_fixed_for_run` answers the repeats from the run's first answers, as Dagster's own
+sensors and asset daemon do within a tick (`CachingDynamicPartitionsLoader`). Partitions added or
+deleted through this instance meanwhile clear those answers.
 """
 
 from __future__ import annotations
@@ -51,6 +62,7 @@ POOL_RECYCLE_S = 3600  # reconnect after an hour (a server or proxy may drop idl
 POOL_OVERFLOW = 4  # connections beyond the pooled one while several are in use at once
 SQLITE_RUN_ENGINES = 8  # run databases kept open besides the index (a scene's runs are consecutive)
 _pooled: "weakref.WeakSet[dg.DagsterInstance]" = weakref.WeakSet()
+_FIXED_MARK = "_cm3d_partitions_fixed_for_run"  # set on an event log storage inside partitions_fixed_for_run
 
 
 def cheap_bookkeeping() -> dict[str, str]:
@@ -69,8 +81,85 @@ def pooled_connections(instance: dg.DagsterInstance) -> None:
     instance.optimize_for_webserver(statement_timeout=0, pool_recycle=POOL_RECYCLE_S, max_overflow=POOL_OVERFLOW)
     storage = instance.event_log_storage
     if _is_sqlite_event_log(storage):
-        _SqliteEngines(storage).install()
+        _SqliteEngines(storage).install()  # its has_table remembers the tables it found, per index engine
+    else:
+        _remember_schema(storage, ("has_table",))
+    _remember_schema(storage, ("has_asset_key_col",))
+    _remember_schema(instance.run_storage, ("has_run_stats_index_cols", "has_bulk_actions_selector_cols", "has_backfill_id_column",
+                                            "has_bulk_action_job_name_column", "has_backfill_tags_table"))
     _pooled.add(instance)
+
+
+@contextmanager
+def partitions_fixed_for_run(instance: dg.DagsterInstance) -> Iterator[None]:
+    """While the block runs, `instance`'s event log answers each dynamic-partition question
+    (`has_dynamic_partition`, `get_dynamic_partitions`) once and repeats the answer; adding or
+    deleting partitions through it clears the answers. Restored afterwards."""
+    storage = instance.event_log_storage
+    asked = ("has_dynamic_partition", "get_dynamic_partitions")
+    changes = ("add_dynamic_partitions", "delete_dynamic_partition")
+    if storage.__dict__.get(_FIXED_MARK) or not all(callable(getattr(storage, name, None)) for name in asked + changes):
+        yield  # already inside such a block (its answers stand), or a storage without these methods
+        return
+    answers: dict[tuple, Any] = {}
+
+    def remembering(ask: Any, name: str) -> Any:
+        def answer(*args: Any, **kwargs: Any) -> Any:
+            key = (name, args, tuple(sorted(kwargs.items())))
+            if key not in answers:
+                answers[key] = ask(*args, **kwargs)
+            value = answers[key]
+            return list(value) if isinstance(value, list) else value  # a caller's list is its own
+        return answer
+
+    def forgetting(change: Any) -> Any:
+        def changed(*args: Any, **kwargs: Any) -> Any:
+            answers.clear()
+            try:
+                return change(*args, **kwargs)
+            finally:
+                answers.clear()
+        return changed
+
+    before = {name: storage.__dict__[name] for name in (*asked, *changes) if name in storage.__dict__}
+    for name in asked:
+        storage.__dict__[name] = remembering(getattr(storage, name), name)
+    for name in changes:
+        storage.__dict__[name] = forgetting(getattr(storage, name))
+    storage.__dict__[_FIXED_MARK] = True
+    try:
+        yield
+    finally:
+        for name in (*asked, *changes, _FIXED_MARK):
+            storage.__dict__.pop(name, None)
+        storage.__dict__.update(before)
+
+
+def _remember_schema(storage: Any, names: tuple[str, ...]) -> None:
+    """Make `storage`'s catalogue questions (`has_table(name)`, `has_asset_key_col(column)`, ...)
+    ask the database until the answer is yes, then answer yes from memory: migrations add tables
+    and columns, never drop them, so a yes stays true; a no is asked again (a migration may follow).
+    Methods `storage` lacks (another storage class, another Dagster version) are left alone."""
+    for name in names:
+        original = getattr(storage, name, None)
+        if not callable(original):
+            continue
+        storage.__dict__[name] = _remembering_yes(original)
+
+
+def _remembering_yes(ask: Any) -> Any:
+    found: set[tuple] = set()
+
+    def remembered(*args: Any) -> bool:
+        if args in found:
+            return True
+        answer = bool(ask(*args))
+        if answer:
+            found.add(args)
+        return answer
+
+    remembered.__wrapped__ = ask
+    return remembered
 
 
 # Dagster 1.13's SQLite event log, spelled here so that run-time code imports nothing private

@@ -21,7 +21,7 @@ from assets.run_order import ROLLUP_JOB, SUMMARY_JOB, scene_requests
 from assets.training import stage_run_requests
 from cm3d_pipeline.errors import Cm3dError
 from cm3d_pipeline.orchestration import definitions as d
-from cm3d_pipeline.orchestration.bookkeeping import cheap_bookkeeping, pooled_connections
+from cm3d_pipeline.orchestration.bookkeeping import cheap_bookkeeping, partitions_fixed_for_run, pooled_connections
 from cm3d_pipeline.orchestration.quiet import prepare_instance_home
 from cm3d_pipeline.scenes import discover_logs
 from cm3d_pipeline.sensors.reader import SceneLog
@@ -53,13 +53,41 @@ def quiet_run_config(log_level: str) -> dict[str, Any]:
     return {"loggers": {"console": {"config": {"log_level": log_level}}}}
 
 
+EPHEMERAL_JOB = "__ephemeral_asset_job__"  # the job name dagster.materialize gives its runs (kept: runs look the same)
+
+
+class LocalRunner:
+    """In-process runs of selections of the code location's assets and checks on one instance with
+    one resource dict, each as `dagster.materialize` runs it; a selection's job is built once
+    (definitions, job and snapshot id cost ~30 ms per run when built again)."""
+
+    def __init__(self, instance: dg.DagsterInstance, resources: dict[str, object]) -> None:
+        self.instance, self.resources = instance, resources
+        self.jobs: dict[tuple, dg.JobDefinition] = {}
+
+    def job(self, selection: list) -> dg.JobDefinition:
+        key = tuple(getattr(item, "key", item) for item in selection)
+        if key not in self.jobs:
+            defs = dg.Definitions(jobs=[dg.define_asset_job(name=EPHEMERAL_JOB, selection=selection)],
+                                  assets=[*d.ALL_ASSETS, *ASSET_CHECKS], resources=self.resources)
+            defs.resolve_all_job_defs()  # validates the graph and resources, as dagster.materialize does
+            self.jobs[key] = defs.resolve_job_def(EPHEMERAL_JOB)
+        return self.jobs[key]
+
+    def materialize(self, selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:
+        """One run of `selection` (kwargs: partition_key, tags, run_config)."""
+        cheap_bookkeeping()
+        pooled_connections(self.instance)
+        job = self.job(selection)
+        with partitions_fixed_for_run(self.instance):
+            return job.execute_in_process(instance=self.instance, **kwargs)
+
+
 def materialize_selection(instance: dg.DagsterInstance, selection: list, resources: dict[str, object],
                           **kwargs: Any) -> dg.ExecuteInProcessResult:
     """One in-process run of `selection` among the code location's assets and checks, as the job of
     that selection runs it (kwargs: partition_key, tags, run_config)."""
-    cheap_bookkeeping()
-    pooled_connections(instance)
-    return dg.materialize([*d.ALL_ASSETS, *ASSET_CHECKS], selection=selection, instance=instance, resources=resources, **kwargs)
+    return LocalRunner(instance, resources).materialize(selection, **kwargs)
 
 
 def run_scenes(
@@ -111,8 +139,7 @@ def run_scenes(
     exports = as_path(export_dir) if export_dir is not None else as_path(label_root).parent / "exports"
     rollup_config = {**quiet, "ops": {"scene_export": {"config": {"export_dir": str(exports)}}}}
 
-    def materialize(selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:
-        return materialize_selection(instance, selection, res, **kwargs)
+    materialize = LocalRunner(instance, res).materialize
 
     for scene in counts:
         start = time.perf_counter()

@@ -355,6 +355,82 @@ def test_the_sqlite_event_log_bookkeeping_replaces_is_where_it_says() -> None:
     assert all(callable(getattr(cls, name, None)) for name in ("_connect", "has_table", "dispose", "_initdb", "path_for_shard"))
 
 
+def test_catalogue_answers_that_were_yes_are_remembered_and_a_no_is_asked_again() -> None:
+    """bookkeeping._remember_schema: a table or column found stays found (migrations only add); one
+    not found yet is asked again (a migration may add it); methods a storage lacks are left alone."""
+    from cm3d_pipeline.orchestration import bookkeeping
+
+    class Catalogue:
+        def __init__(self) -> None:
+            self.tables, self.asked = {"runs"}, []
+
+        def has_table(self, name: str) -> bool:
+            self.asked.append(name)
+            return name in self.tables
+
+    storage = Catalogue()
+    bookkeeping._remember_schema(storage, ("has_table", "has_asset_key_col"))
+    assert [storage.has_table("runs") for _ in range(3)] == [True] * 3 and storage.asked == ["runs"]
+    assert storage.has_table("dynamic_partitions") is False and storage.has_table("dynamic_partitions") is False
+    storage.tables.add("dynamic_partitions")  # `dagster instance migrate` added it
+    assert storage.has_table("dynamic_partitions") and storage.has_table("dynamic_partitions")
+    assert storage.asked == ["runs"] + ["dynamic_partitions"] * 3 and not hasattr(storage, "has_asset_key_col")
+
+
+def test_within_a_run_each_partition_question_is_asked_once_and_a_change_clears_the_answers(instance) -> None:
+    from cm3d_pipeline.orchestration.bookkeeping import partitions_fixed_for_run
+
+    storage = instance.event_log_storage
+    register_scene_partitions(instance, {"scene-a": 2})
+    asked: list[tuple] = []
+    ask = storage.has_dynamic_partition
+    storage.__dict__["has_dynamic_partition"] = lambda *a: asked.append(a) or ask(*a)  # counts the queries made
+    try:
+        with partitions_fixed_for_run(instance):
+            with partitions_fixed_for_run(instance):  # nested: the outer answers stand
+                assert all(instance.has_dynamic_partition("scene", "scene-a") for _ in range(5))
+            assert not instance.has_dynamic_partition("scene", "scene-b")
+            frames = instance.get_dynamic_partitions("scene")
+            frames.append("mutated by a caller")  # a caller's list is its own
+            assert instance.get_dynamic_partitions("scene") == ["scene-a"]
+            assert asked == [("scene", "scene-a"), ("scene", "scene-b")]
+            instance.add_dynamic_partitions("scene", ["scene-b"])  # through this instance: answers cleared
+            assert instance.has_dynamic_partition("scene", "scene-b") and instance.get_dynamic_partitions("scene") == ["scene-a", "scene-b"]
+            assert asked[-1] == ("scene", "scene-b") and len(asked) == 3
+        assert "get_dynamic_partitions" not in storage.__dict__ and "add_dynamic_partitions" not in storage.__dict__
+        assert storage.__dict__["has_dynamic_partition"].__name__ == "<lambda>"  # what was there before is back
+    finally:
+        storage.__dict__.pop("has_dynamic_partition", None)
+
+
+def test_local_runs_ask_each_partition_question_once_per_run_and_build_each_job_once(logs: Path, tmp_path: Path,
+                                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """cm3d's local runs (local_runs.LocalRunner): Dagster's dozens of dynamic-partition lookups per
+    run reach the event log once each, and a selection's job is built once for all scenes."""
+    from cm3d_pipeline.orchestration import local_runs
+    from tests import dagster_internals as internals
+
+    asked: dict[tuple, int] = {}
+    real = internals.SqliteEventLogStorage.has_dynamic_partition
+
+    def counting(self, name: str, key: str) -> bool:
+        asked[(name, key)] = asked.get((name, key), 0) + 1
+        return real(self, name, key)
+
+    monkeypatch.setattr(internals.SqliteEventLogStorage, "has_dynamic_partition", counting)
+    built: list[tuple] = []
+    job = local_runs.LocalRunner.job
+    monkeypatch.setattr(local_runs.LocalRunner, "job", lambda self, sel: (built.append(tuple(a.key for a in sel))
+                                                                        if tuple(a.key for a in sel) not in self.jobs else None) or job(self, sel))
+    (tmp_path / "home").mkdir()
+    with dg.instance_for_test(temp_dir=str(tmp_path / "home")) as inst:
+        results = run_scenes(inst, logs, tmp_path / "labels", log_level="CRITICAL")
+        runs = inst.get_runs()
+    assert [r.scene for r in results] == ["tiny-a", "tiny-b"] and len(runs) == 7  # 3 per scene + the summary
+    assert asked and max(asked.values()) <= 3, asked  # at most once in each of a scene's 3 runs
+    assert len(built) == len(set(built)) == 4  # ingest, frames, rollup, summary: one job each
+
+
 def _sqlite_schema(path: str) -> dict:
     """A SQLite database's tables and indexes, alembic revision and journal mode."""
     import sqlite3
