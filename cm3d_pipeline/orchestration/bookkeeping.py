@@ -25,7 +25,9 @@ more cost: a new SQLAlchemy engine, connection and close for every query, on the
 and on each run's own database (3,400 per 40-keyframe scene, ~30 % of a SQLite run's wall time
 here); `pooled_connections` keeps one engine per database file for that instance instead
 (`_SqliteEngines`), and a new run's database is a copy of an empty initialised one instead of
-being created and stamped by alembic again (~60 ms per run). On both backends the storages ask
+being created and stamped by alembic again (~60 ms per run), and its connections to WAL-mode
+databases commit with `synchronous=NORMAL` (no fsync per commit; SQLite's advice for WAL: durable
+across a crash of the process, intact after a power loss that may roll back the last commits). On both backends the storages ask
 the database's catalogue whether a table or column exists before many ordinary queries (before
 every dynamic-partition lookup, every asset-record read, every run-stats query: ~700 catalogue
 queries per 40-keyframe scene, ~0.9 s of it on Postgres); `pooled_connections` remembers the
@@ -51,7 +53,7 @@ from contextlib import contextmanager
 from typing import Any
 
 import dagster as dg
-from sqlalchemy import create_engine
+from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.pool import NullPool
 
@@ -174,6 +176,19 @@ def _is_sqlite_event_log(storage: Any) -> bool:
     return (type(storage).__module__, type(storage).__name__) == SQLITE_EVENT_LOG_CLASS
 
 
+def _commit_without_fsync_in_wal(dbapi_connection: Any, _record: Any) -> None:
+    """A new connection to a database in WAL mode (Dagster's event logs) commits without an fsync
+    each: `synchronous=NORMAL`, SQLite's advice for WAL. A commit stays durable when the process
+    dies; after a power loss the database is intact and its last commits may be rolled back.
+    Other journal modes keep SQLite's default (FULL), where NORMAL could corrupt on a power loss."""
+    cursor = dbapi_connection.cursor()
+    try:
+        if str(cursor.execute("PRAGMA journal_mode").fetchone()[0]).lower() == "wal":
+            cursor.execute("PRAGMA synchronous=NORMAL")
+    finally:
+        cursor.close()
+
+
 class _SqliteEngines:
     """One SQLAlchemy engine per database file of a SqliteEventLogStorage, kept across queries.
 
@@ -232,9 +247,11 @@ class _SqliteEngines:
                 fresh = False
             engine = create_engine(storage.conn_string_for_shard(shard), pool_size=1, max_overflow=POOL_OVERFLOW,
                                    connect_args={"timeout": SQLITE_BUSY_TIMEOUT_S})
+            event.listen(engine, "connect", _commit_without_fsync_in_wal)
             if fresh:
                 storage._initdb(engine)
                 storage._initialized_dbs.add(shard)
+                engine.dispose()  # its connection predates WAL mode: the next one gets synchronous=NORMAL
             self.engines[shard] = engine
         self.engines.move_to_end(shard)
         runs = [k for k in self.engines if k != SQLITE_INDEX_SHARD]

@@ -467,6 +467,10 @@ def test_pooled_sqlite_storage_keeps_engines_and_reads_back_every_event(logs: Pa
             if pooled:
                 engines = inst.event_log_storage._connect.__self__.engines
                 assert len(engines) <= 1 + 2 and "index" in engines
+                for engine in engines.values():  # WAL databases commit without an fsync each
+                    with engine.connect() as conn:
+                        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+                        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL (FULL is 2)
                 inst.wipe()
                 assert inst.get_event_records(dg.EventRecordsFilter(dg.DagsterEventType.ASSET_MATERIALIZATION), limit=10) == []
                 run_scenes(inst, logs, tmp_path / "labels-again", scenes=["tiny-a"], log_level="CRITICAL")
