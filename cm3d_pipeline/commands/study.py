@@ -43,7 +43,20 @@ def load_preset(name: str) -> dict[str, Any]:
         raise Cm3dError(f"study preset {name!r} is unknown; available: {', '.join(preset_names())}")
     doc = json.loads(resources.files("cm3d_pipeline.data").joinpath("study_presets").joinpath(f"{name}.json").read_text())
     doc.pop("_doc", None)
+    check_model_stages(doc, name)
     return doc
+
+
+def check_model_stages(doc: dict[str, Any], name: str) -> None:
+    """A preset's `model_stages` ({model: {stage: settings}}, laid over `stages` for that model's
+    chain) may name only known models and the preset's stages."""
+    for model, stages in doc.get("model_stages", {}).items():
+        if model not in MODEL_KINDS:
+            raise Cm3dError(f"study preset {name!r}: model_stages names unknown model {model!r}; available: {', '.join(MODEL_KINDS)}")
+        unknown = sorted(set(stages) - set(doc["stages"]))
+        if unknown:
+            raise Cm3dError(f"study preset {name!r}: model_stages[{model!r}] names unknown stage {unknown[0]!r}; "
+                            f"stages: {', '.join(doc['stages'])}")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -263,6 +276,8 @@ def _op_config(graph: Any, p: dict[str, Any], seed: int, rounds: int, schedules:
     from assets.training_recipes import PASTED_PRETRAINED, copy_paste_finetunes, schedule_name
 
     stage, n = p["stages"], graph.name
+    overrides = p.get("model_stages", {}).get(graph.model, {})  # one model's stage settings on top of `stages`
+    stage = {k: {**v, **overrides.get(k, {})} for k, v in stage.items()}
     ops: dict[str, dict[str, Any]] = {
         n("detector_eval"): {"max_range": p["eval_max_range_m"]},
         n("pretrained_detector"): stage["pretrained_detector"], n("finetuned_detector"): stage["finetuned_detector"],

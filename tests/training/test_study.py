@@ -111,6 +111,30 @@ def test_unknown_or_incomplete_models_fail_before_generation(tmp_path: Path, mon
     assert not out.exists()
 
 
+def test_a_presets_model_stages_set_that_models_chain_alone_and_name_only_known_things() -> None:
+    """`model_stages` in a study preset: the ci preset's camera-only student pre-trains longer and
+    fine-tunes at a lower rate; the other chains keep the preset's stages; typos are refused."""
+    from assets.training import build_training_graph
+    from cm3d_pipeline.commands import study
+    from cm3d_pipeline.errors import Cm3dError
+
+    p = study.load_preset("ci")
+    lidar = build_training_graph(("5pct",), rounds=1)
+    configs = {m: study._op_config(build_training_graph(("5pct",), rounds=1, model=m, lidar=lidar) if m != "centerpoint" else lidar,
+                                   p, 0, 1, [1], False) for m in ("centerpoint", "bevfusion", "bevfusion-c")}
+    camera = configs["bevfusion-c"]
+    assert camera["bevfusion_c_pretrained_detector"] == {"epochs": 40}
+    assert camera["bevfusion_c_finetuned_detector"] == {**p["stages"]["finetuned_detector"], "lr_max": 1e-4}
+    assert camera["bevfusion_c_scratch_detector"] == p["stages"]["scratch_detector"]  # scratch keeps its rate
+    assert configs["bevfusion"]["bevfusion_pretrained_detector"] == configs["centerpoint"]["pretrained_detector"] == {"epochs": 20}
+    for bad, message in (({"bevfusion_c": {}}, "unknown model 'bevfusion_c'"),
+                         ({"bevfusion-c": {"finetune": {}}}, "unknown stage 'finetune'")):
+        with pytest.raises(Cm3dError, match=message):
+            study.check_model_stages({**p, "model_stages": bad}, "mine")
+    for name in study.preset_names():  # every shipped preset passes
+        study.load_preset(name)
+
+
 @pytest.mark.parametrize("option, value, message", [
     ("--schedules", "2,3", "starting at 1"), ("--schedules", "1,2,2", "ascending"), ("--schedules", "1,x", "whole multiples"),
     ("--budgets", "5,5", "each budget once"), ("--budgets", "0,10", "in (0, 100]"), ("--budgets", "5,150", "in (0, 100]"),
