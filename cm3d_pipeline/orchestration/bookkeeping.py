@@ -25,13 +25,15 @@ more cost: a new SQLAlchemy engine, connection and close for every query, on the
 and on each run's own database (3,400 per 40-keyframe scene, ~30 % of a SQLite run's wall time
 here); `pooled_connections` keeps one engine per database file for that instance instead
 (`_SqliteEngines`), and a new run's database is a copy of an empty initialised one instead of
-being created and stamped by alembic again (~60 ms per run), and its connections to WAL-mode
+being created and stamped by alembic again (~60 ms per run); its connections to WAL-mode
 databases commit with `synchronous=NORMAL` (no fsync per commit; SQLite's advice for WAL: durable
-across a crash of the process, intact after a power loss that may roll back the last commits). On both backends the storages ask
-the database's catalogue whether a table or column exists before many ordinary queries (before
-every dynamic-partition lookup, every asset-record read, every run-stats query: ~700 catalogue
-queries per 40-keyframe scene, ~0.9 s of it on Postgres); `pooled_connections` remembers the
-answers that were yes (`_remember_schema`), since migrations only add tables and columns.
+across a crash of the process, intact after a power loss that may roll back the last commits).
+
+On both backends the storages ask the database's catalogue whether a table or column exists
+before many ordinary queries (before every dynamic-partition lookup, every asset-record read,
+every run-stats query: ~700 catalogue queries per 40-keyframe scene, ~0.9 s of it on Postgres);
+`pooled_connections` remembers the answers that were yes (`_remember_schema`), since migrations
+only add tables and columns.
 
 Within one of cm3d's local runs, Dagster asks the event log whether a scene or frame partition
 exists ~300 times per 40-keyframe run and lists a dimension's partitions ~250 times (to resolve
