@@ -1,0 +1,113 @@
+"""Dagster's part of a labeling run with cm3d's bookkeeping shortcuts on and off, alternating.
+
+The shortcuts (cm3d_pipeline/orchestration/bookkeeping.py, local_runs.LocalRunner): catalogue
+answers that were yes remembered (`_remember_schema`), each dynamic-partition question answered
+once per run (`partitions_fixed_for_run`), each selection's job built once, and SQLite's WAL
+databases committing with synchronous=NORMAL. "off" is Dagster as it comes for those four (the
+pooled connections and the copied SQLite run databases stay on in both: bench_pipeline.py
+measured them). Each trial labels the same synthetic scenes (oracle detector, box masks) on a
+fresh instance through `run_scenes`, with the trials of both modes alternating so that this
+machine's drift hits both; Dagster's part = (wall - compute - IO manager) per frame, as in
+bench_pipeline.py, fixed costs included.
+
+    python bench/bench_bookkeeping.py [--backends sqlite,postgres] [--pairs 3] [--scenes 2]
+                                      [--keyframes 40] [--width 320 --height 180]
+
+Writes bench/results/bookkeeping.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import statistics
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench import bench_pipeline as pipeline  # noqa: E402
+from bench._common import write_results  # noqa: E402
+
+
+@contextlib.contextmanager
+def shortcuts(on: bool) -> Iterator[None]:
+    """The four shortcuts as they are (on) or replaced by Dagster's own behaviour (off)."""
+    from cm3d_pipeline.orchestration import bookkeeping, local_runs
+
+    if on:
+        yield
+        return
+    saved = (bookkeeping._remember_schema, bookkeeping._commit_without_fsync_in_wal, local_runs.partitions_fixed_for_run,
+             local_runs.LocalRunner.job)
+    build = local_runs.LocalRunner.job
+
+    def rebuilt(runner: local_runs.LocalRunner, selection: list):
+        runner.jobs.clear()  # built again for every run, as dagster.materialize does
+        return build(runner, selection)
+
+    bookkeeping._remember_schema = lambda storage, names: None
+    bookkeeping._commit_without_fsync_in_wal = lambda connection, record: None
+    local_runs.partitions_fixed_for_run = lambda instance: contextlib.nullcontext()
+    local_runs.LocalRunner.job = rebuilt
+    try:
+        yield
+    finally:
+        (bookkeeping._remember_schema, bookkeeping._commit_without_fsync_in_wal, local_runs.partitions_fixed_for_run,
+         local_runs.LocalRunner.job) = saved
+
+
+def trial(backend: str, server, root: Path, logs: Path, tag: str, keyframes: int) -> dict:
+    context = pipeline.sqlite_instance(root, tag) if backend == "sqlite" else pipeline.postgres_instance(server, root, tag)
+    with context as instance:
+        run = pipeline.measure(instance, logs, root / f"labels-{tag}", keyframes)
+    dagster = run["ms_per_frame"] - run["compute_ms_per_frame"] - run["io_manager_ms_per_frame"]
+    return {"ms_per_frame": run["ms_per_frame"], "compute_ms_per_frame": run["compute_ms_per_frame"],
+            "dagster_ms_per_frame": round(dagster, 1), "dagster_share": run["dagster_share"],
+            "events_per_frame": run["events_per_frame"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", default="sqlite,postgres")
+    parser.add_argument("--pairs", type=int, default=3, help="alternating off/on pairs per backend (default 3)")
+    parser.add_argument("--scenes", type=int, default=2)
+    parser.add_argument("--keyframes", type=int, default=40)
+    parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--height", type=int, default=180)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    figures: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory(prefix="cm3d-bench-bookkeeping-") as tmp:
+        root = Path(tmp)
+        pipeline.make_logs(root, args.scenes, args.keyframes, args.width, args.height, args.seed, args.scenes)
+        server_context = pipeline.postgres_server() if "postgres" in backends else contextlib.nullcontext()
+        with server_context as server:
+            for backend in backends:
+                trials: dict[str, list[dict]] = {"off": [], "on": []}
+                for pair in range(args.pairs):
+                    for mode in ("off", "on"):
+                        with shortcuts(mode == "on"):
+                            result = trial(backend, server, root, root / "logs", f"{backend}_{mode}_{pair}", args.keyframes)
+                        trials[mode].append(result)
+                        print(f"{backend} {mode} {pair + 1}/{args.pairs}: {result['ms_per_frame']} ms/frame wall, "
+                              f"Dagster {result['dagster_ms_per_frame']} ms/frame ({result['dagster_share']:.0%})", flush=True)
+                median = {mode: statistics.median(t["dagster_ms_per_frame"] for t in runs) for mode, runs in trials.items()}
+                figures[backend] = {"trials": trials, "median_dagster_ms_per_frame": median,
+                                    "ratio_on_over_off": round(median["on"] / median["off"], 3)}
+                print(f"{backend}: Dagster's part {median['off']:.1f} -> {median['on']:.1f} ms/frame "
+                      f"(x{figures[backend]['ratio_on_over_off']:.2f})", flush=True)
+    path = write_results("bookkeeping", {
+        "setup": {"scenes": args.scenes, "keyframes_per_scene": args.keyframes, "image": [args.width, args.height], "cameras": 6,
+                  "detector": "oracle", "segmenter": "box", "pairs": args.pairs,
+                  "off": "Dagster's catalogue checks, a query per partition question, a job per run, SQLite synchronous=FULL"},
+        "backends": figures,
+    })
+    print(f"written to {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
