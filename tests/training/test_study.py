@@ -123,7 +123,7 @@ def test_a_presets_model_stages_set_that_models_chain_alone_and_name_only_known_
     configs = {m: study._op_config(build_training_graph(("5pct",), rounds=1, model=m, lidar=lidar) if m != "centerpoint" else lidar,
                                    p, 0, 1, [1], False) for m in ("centerpoint", "bevfusion", "bevfusion-c")}
     camera = configs["bevfusion-c"]
-    assert camera["bevfusion_c_pretrained_detector"] == {"epochs": 40}
+    assert camera["bevfusion_c_pretrained_detector"] == {"epochs": 80}
     assert camera["bevfusion_c_finetuned_detector"] == {**p["stages"]["finetuned_detector"], "lr_max": 1e-4}
     assert camera["bevfusion_c_scratch_detector"] == p["stages"]["scratch_detector"]  # scratch keeps its rate
     assert configs["bevfusion"]["bevfusion_pretrained_detector"] == configs["centerpoint"]["pretrained_detector"] == {"epochs": 20}
