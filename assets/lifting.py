@@ -58,7 +58,7 @@ def lidar_sweeps(context: dg.AssetExecutionContext, labeling: LabelingSettings, 
     return versioned_output(context, values, stage_settings("lidar_sweeps", {"labeling": labeling}))
 
 
-@frame_asset(GROUP, code_version="6", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
+@frame_asset(GROUP, code_version="5", lidar_sweeps=dg.AssetIn(), camera_masks=dg.AssetIn(key="camera_masks"))
 def frame_cuboids(context: dg.AssetExecutionContext, labeling: LabelingSettings, sensor_logs: SensorLogStore,
                   scene_manifest: dict[str, dict], lidar_sweeps: FrameInputs,
                   camera_masks: FrameInputs) -> dg.Output:

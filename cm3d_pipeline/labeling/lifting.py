@@ -280,10 +280,9 @@ def fit_headings(objects: list[ObjectPoints], classes: list[str], lwh: NDArray, 
             continue
         fit = lshape_axes(obj.fit_xy)
         lane = sources[i] == "lane"
-        has_lane = bool(np.isfinite(nearest_lane_yaw[i]))
-        road = nearest_lane_yaw[i] if has_lane else geometry.ego_yaw_rad
+        road = nearest_lane_yaw[i] if np.isfinite(nearest_lane_yaw[i]) else geometry.ego_yaw_rad
         reference = motion_yaw if moving else road
-        fitted = choose_heading(fit, lwh[i, 0], lwh[i, 1], reference, reference_known=moving or has_lane)
+        fitted = choose_heading(fit, lwh[i, 0], lwh[i, 1], reference)
         if lane and abs(wrap_angle(2 * (fitted - yaw[i]))) / 2 <= agree:
             if moving:
                 yaw[i] = float(facing(yaw[i], motion_yaw))

@@ -8,8 +8,7 @@ Without a map every box used to get one fixed heading. Here the heading comes fr
   One vectorised search over yaw candidates (no per-point loop), in cache-sized blocks of points.
 - `choose_heading`: which of the two axes is the object's long side (the visible extent says so
   when it is clearly longer than the class's short side; otherwise the axis nearer a reference
-  direction: its motion, else the road; without either, an end face seen alone runs across the
-  long side, else the ego heading decides), the heading along or across it
+  direction: its motion, else the road, else the ego heading), the heading along or across it
   (a barrier's heading crosses its long side), and which way the object faces (the reference).
 - `anchored_centre`: the prior-size box placed against the faces the sensor sees: along each
   box axis whose visible extent is shorter than the box, the box starts at the face nearest the
@@ -28,9 +27,6 @@ from cm3d_pipeline.geometry import wrap_angle
 YAW_STEP_RAD = np.deg2rad(1.0)
 _MIN_EDGE_DISTANCE_M = 0.01
 _ELONGATED_MARGIN_M = 0.4
-_END_FACE_ELONGATION = 1.5  # length / width of the classes whose end face says where their long side runs
-_END_FACE_MIN_WIDTH = 0.5  # an end face spans at least this fraction of the prior's width
-_END_FACE_MAX_DEPTH = 0.3  # ... and is thin: its depth at most this fraction of its span
 _FIT_BLOCK_ROWS = 1024  # rows of lshape_axes' (points, yaw) blocks; up to this many points whole arrays are as fast
 
 
@@ -142,8 +138,7 @@ def lshape_axes_reference(xy: NDArray, *, step_rad: float = YAW_STEP_RAD) -> Axe
     return AxesFit(float(angles[best]), extents)
 
 
-def choose_heading(fit: AxesFit, length_m: float, width_m: float, reference_yaw_rad: float, *,
-                   reference_known: bool = True) -> float:
+def choose_heading(fit: AxesFit, length_m: float, width_m: float, reference_yaw_rad: float) -> float:
     """The box yaw from an axes fit: which axis is the heading, and which way along it.
 
     The object's long side lies along the fitted axis with the clearly longer visible extent
@@ -157,16 +152,11 @@ def choose_heading(fit: AxesFit, length_m: float, width_m: float, reference_yaw_
         length_m, width_m: the class prior's size (length along the heading).
         reference_yaw_rad: the direction the object's long side most likely runs (its motion,
             the road, the ego); the heading faces the same way.
-        reference_known: False when the reference is only the ego's heading (no motion, no
-            lane): then an end face seen alone says where the long side runs
-            (`end_face_long_axis`) before the reference does.
 
     Returns:
         yaw in (-pi, pi].
     """
     long_axis = visible_long_axis(fit, length_m, width_m)
-    if long_axis is None and not reference_known:
-        long_axis = end_face_long_axis(fit, length_m, width_m)
     if long_axis is None:  # the visible part does not say which side is the long one: the reference decides
         d1 = abs(wrap_angle(2 * (fit.yaw_rad - reference_yaw_rad))) / 2
         d2 = abs(wrap_angle(2 * (fit.yaw_rad + np.pi / 2 - reference_yaw_rad))) / 2
@@ -186,23 +176,6 @@ def visible_long_axis(fit: AxesFit, length_m: float, width_m: float) -> float | 
     if max(e1, e2) > short_side + _ELONGATED_MARGIN_M and max(length_m, width_m) > short_side:
         return fit.yaw_rad if e1 >= e2 else fit.yaw_rad + np.pi / 2
     return None
-
-
-def end_face_long_axis(fit: AxesFit, length_m: float, width_m: float) -> float | None:
-    """Yaw (mod pi) of the long side of an elongated object whose points show one end face, else None.
-
-    Points along one thin line about as wide as the prior's width (a rear, front or end face
-    seen alone: the line at least half that width, its depth under a third of its length) are
-    that face: the long side runs across it. Only for classes whose heading runs along their
-    length (not barriers), and only where nothing better says which side is long.
-    """
-    e1, e2 = fit.extents_m
-    face, depth = max(e1, e2), min(e1, e2)
-    if length_m < _END_FACE_ELONGATION * width_m or face < _END_FACE_MIN_WIDTH * width_m:
-        return None
-    if depth > _END_FACE_MAX_DEPTH * face:
-        return None
-    return fit.yaw_rad + np.pi / 2 if e1 >= e2 else fit.yaw_rad
 
 
 def facing(axis_yaw_rad: float | NDArray, reference_yaw_rad: float | NDArray) -> NDArray:

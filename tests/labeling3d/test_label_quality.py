@@ -19,7 +19,7 @@ from cm3d_pipeline.labeling.ground import estimate_ground
 from cm3d_pipeline.labeling.lifting import cuboids_from_point_groups, lift_frame
 from cm3d_pipeline.labeling.motion import compensate, estimate_motion
 from cm3d_pipeline.labeling.priors import load_shape_priors
-from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, end_face_long_axis, lshape_axes
+from cm3d_pipeline.labeling.shape_fit import anchored_centre, choose_heading, lshape_axes
 
 PRIORS = load_shape_priors("llm")
 VEHICLES = ("car", "truck", "bus", "trailer", "construction_vehicle")
@@ -200,24 +200,6 @@ def test_lshape_fit_recovers_yaw_centre_and_length_axis() -> None:
     assert np.hypot(*(est - centre)) < 0.1
     rear_only = centre + (rear + rng.normal(0, 0.02, rear.shape)) @ axes  # only the rear face: the reference decides
     assert abs(wrap_angle(choose_heading(lshape_axes(rear_only), l, w, reference_yaw_rad=0.5) - yaw)) < np.deg2rad(5)
-
-
-def test_an_end_face_alone_turns_the_long_side_across_it_when_nothing_else_says() -> None:
-    """A trailer parked end-on to the road shows only its end: the long side runs across that face,
-    not along the ego's heading; a map lane or the motion, when there is one, still decides."""
-    yaw, centre, l, w = 2.3, np.array([30.0, -8.0]), 12.0, 2.6
-    axes = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
-    rng = np.random.default_rng(2)
-    end = np.column_stack([np.full(40, -l / 2), np.linspace(-w / 2, w / 2, 40)]) + rng.normal(0, 0.03, (40, 2))
-    fit = lshape_axes(centre + end @ axes)
-    ego_heading = yaw - np.pi / 2 + 0.2  # the road runs along the row of trailer ends
-    guessed = choose_heading(fit, l, w, ego_heading, reference_known=False)
-    assert abs(wrap_angle(2 * (guessed - yaw))) / 2 < np.deg2rad(5)
-    assert abs(wrap_angle(2 * (choose_heading(fit, l, w, ego_heading) - yaw - np.pi / 2))) / 2 < np.deg2rad(5)
-    # a blob (depth about its width) or a barrier (heading across its long side) gets no such guess
-    blob = np.concatenate([end, end + [1.5, 0.0]])
-    assert end_face_long_axis(lshape_axes(centre + blob @ axes), l, w) is None
-    assert end_face_long_axis(fit, 0.5, 2.5) is None
 
 
 def test_headings_without_a_map_come_from_the_points(frame_data) -> None:
