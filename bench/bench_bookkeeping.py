@@ -1,19 +1,23 @@
-"""Dagster's part of a labeling run with cm3d's bookkeeping shortcuts on and off, alternating.
+"""Dagster's part of a labeling run with one thing switched off and on, alternating.
 
-The shortcuts (cm3d_pipeline/orchestration/bookkeeping.py, local_runs.LocalRunner): catalogue
-answers that were yes remembered (`_remember_schema`), each dynamic-partition question answered
-once per run (`partitions_fixed_for_run`), each selection's job built once, and SQLite's WAL
-databases committing with synchronous=NORMAL. "off" is Dagster as it comes for those four (the
-pooled connections and the copied SQLite run databases stay on in both: bench_pipeline.py
-measured them). Each trial labels the same synthetic scenes (oracle detector, box masks) on a
-fresh instance through `run_scenes`, with the trials of both modes alternating so that this
+`--compare shortcuts` (default): cm3d's bookkeeping shortcuts (cm3d_pipeline/orchestration/
+bookkeeping.py, local_runs.LocalRunner): catalogue answers that were yes remembered
+(`_remember_schema`), each dynamic-partition question answered once per run
+(`partitions_fixed_for_run`), each selection's job built once, and SQLite's WAL databases
+committing with synchronous=NORMAL. "off" is Dagster as it comes for those four (the pooled
+connections and the copied SQLite run databases stay on in both: bench_pipeline.py measured them).
+`--compare checks`: the asset-check steps in the runs ("on") or left out of every selection
+("off"), i.e. what the checks' own steps cost Dagster. `--compare compute-logs`: Dagster's local
+compute-log manager ("on", what shows a run's stdout in the UI; 4 helper processes per run) or
+the NoOp one ("off"). Each trial labels the same synthetic scenes (oracle detector, box masks) on
+a fresh instance through `run_scenes`, with the trials of both modes alternating so that this
 machine's drift hits both; Dagster's part = (wall - compute - IO manager) per frame, as in
 bench_pipeline.py, fixed costs included.
 
-    python bench/bench_bookkeeping.py [--backends sqlite,postgres] [--pairs 3] [--scenes 2]
-                                      [--keyframes 40] [--width 320 --height 180]
+    python bench/bench_bookkeeping.py [--compare shortcuts|checks|compute-logs] [--backends sqlite,postgres]
+                                      [--pairs 3] [--scenes 2] [--keyframes 40] [--width 320 --height 180]
 
-Writes bench/results/bookkeeping.json.
+Writes bench/results/bookkeeping.json (shortcuts) or bookkeeping_<compare>.json.
 """
 
 from __future__ import annotations
@@ -58,8 +62,48 @@ def shortcuts(on: bool) -> Iterator[None]:
          local_runs.LocalRunner.job) = saved
 
 
-def trial(backend: str, server, root: Path, logs: Path, tag: str, keyframes: int) -> dict:
-    context = pipeline.sqlite_instance(root, tag) if backend == "sqlite" else pipeline.postgres_instance(server, root, tag)
+@contextlib.contextmanager
+def check_steps(on: bool) -> Iterator[None]:
+    """The runs' selections with their asset checks (on, as cm3d runs them) or without (off)."""
+    import dagster as dg
+
+    from assets.checks import ASSET_CHECKS
+    from cm3d_pipeline.orchestration import definitions as d
+    from cm3d_pipeline.orchestration import local_runs
+
+    if on:
+        yield
+        return
+    saved = local_runs.LocalRunner.job
+
+    def without_checks(runner: local_runs.LocalRunner, selection: list):
+        key = ("without checks", *(item.key for item in selection))
+        if key not in runner.jobs:
+            chosen = dg.AssetSelection.assets(*[item.key for item in selection]).without_checks()
+            defs = dg.Definitions(jobs=[dg.define_asset_job(name=local_runs.EPHEMERAL_JOB, selection=chosen)],
+                                  assets=[*d.ALL_ASSETS, *ASSET_CHECKS], resources=runner.resources)
+            runner.jobs[key] = defs.resolve_job_def(local_runs.EPHEMERAL_JOB)
+        return runner.jobs[key]
+
+    local_runs.LocalRunner.job = without_checks
+    try:
+        yield
+    finally:
+        local_runs.LocalRunner.job = saved
+
+
+OFF = {"shortcuts": "Dagster's catalogue checks, a query per partition question, a job per run, SQLite synchronous=FULL",
+       "checks": "every selection without its asset checks (no check steps, no check events)",
+       "compute-logs": "Dagster's NoOpComputeLogManager instead of the local compute-log manager"}
+NOOP_COMPUTE_LOGS = {"compute_logs": {"module": "dagster.core.storage.noop_compute_log_manager",
+                                      "class": "NoOpComputeLogManager"}}
+COMPARES = {"shortcuts": shortcuts, "checks": check_steps, "compute-logs": lambda on: contextlib.nullcontext()}
+OFF_OVERRIDES = {"compute-logs": NOOP_COMPUTE_LOGS}  # instance settings of the "off" trials
+
+
+def trial(backend: str, server, root: Path, logs: Path, tag: str, keyframes: int, overrides: dict | None = None) -> dict:
+    context = (pipeline.sqlite_instance(root, tag, overrides) if backend == "sqlite"
+               else pipeline.postgres_instance(server, root, tag, overrides))
     with context as instance:
         run = pipeline.measure(instance, logs, root / f"labels-{tag}", keyframes)
     dagster = run["ms_per_frame"] - run["compute_ms_per_frame"] - run["io_manager_ms_per_frame"]
@@ -70,6 +114,8 @@ def trial(backend: str, server, root: Path, logs: Path, tag: str, keyframes: int
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--compare", default="shortcuts", choices=sorted(COMPARES),
+                        help="what is switched off and on (default: cm3d's bookkeeping shortcuts)")
     parser.add_argument("--backends", default="sqlite,postgres")
     parser.add_argument("--pairs", type=int, default=3, help="alternating off/on pairs per backend (default 3)")
     parser.add_argument("--scenes", type=int, default=2)
@@ -89,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
                 trials: dict[str, list[dict]] = {"off": [], "on": []}
                 for pair in range(args.pairs):
                     for mode in ("off", "on"):
-                        with shortcuts(mode == "on"):
-                            result = trial(backend, server, root, root / "logs", f"{backend}_{mode}_{pair}", args.keyframes)
+                        overrides = OFF_OVERRIDES.get(args.compare) if mode == "off" else None
+                        with COMPARES[args.compare](mode == "on"):
+                            result = trial(backend, server, root, root / "logs", f"{backend}_{mode}_{pair}", args.keyframes,
+                                           overrides)
                         trials[mode].append(result)
                         print(f"{backend} {mode} {pair + 1}/{args.pairs}: {result['ms_per_frame']} ms/frame wall, "
                               f"Dagster {result['dagster_ms_per_frame']} ms/frame ({result['dagster_share']:.0%})", flush=True)
@@ -99,10 +147,10 @@ def main(argv: list[str] | None = None) -> int:
                                     "ratio_on_over_off": round(median["on"] / median["off"], 3)}
                 print(f"{backend}: Dagster's part {median['off']:.1f} -> {median['on']:.1f} ms/frame "
                       f"(x{figures[backend]['ratio_on_over_off']:.2f})", flush=True)
-    path = write_results("bookkeeping", {
+    path = write_results("bookkeeping" if args.compare == "shortcuts" else f"bookkeeping_{args.compare.replace('-', '_')}", {
         "setup": {"scenes": args.scenes, "keyframes_per_scene": args.keyframes, "image": [args.width, args.height], "cameras": 6,
-                  "detector": "oracle", "segmenter": "box", "pairs": args.pairs,
-                  "off": "Dagster's catalogue checks, a query per partition question, a job per run, SQLite synchronous=FULL"},
+                  "detector": "oracle", "segmenter": "box", "pairs": args.pairs, "compare": args.compare,
+                  "off": OFF[args.compare]},
         "backends": figures,
     })
     print(f"written to {path}")

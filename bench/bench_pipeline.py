@@ -140,12 +140,13 @@ def check_statuses(instance) -> dict[str, Counter]:
 
 
 @contextmanager
-def sqlite_instance(root: Path, tag: str) -> Iterator:
+def sqlite_instance(root: Path, tag: str, overrides: dict | None = None) -> Iterator:
+    """A fresh SQLite instance under root; `overrides`: dagster.yaml sections on top (e.g. compute_logs)."""
     import dagster as dg
 
     folder = root / f"dagster-{tag}"
     folder.mkdir(parents=True)
-    with dg.instance_for_test(temp_dir=str(folder)) as instance:
+    with dg.instance_for_test(temp_dir=str(folder), overrides=overrides) as instance:
         yield instance
 
 
@@ -165,15 +166,19 @@ def postgres_server() -> Iterator:
 
 
 @contextmanager
-def postgres_instance(server, root: Path, tag: str) -> Iterator:
-    """The instance of deploy/dagster.yaml on a fresh database of `server`."""
+def postgres_instance(server, root: Path, tag: str, overrides: dict | None = None) -> Iterator:
+    """The instance of deploy/dagster.yaml on a fresh database of `server`; `overrides`: sections on top."""
     import dagster as dg
+    import yaml
 
     db = f"bench_{tag}"
     server.create_database(db)
     home = root / f"dagster-home-{tag}"
     home.mkdir(parents=True)
     shutil.copyfile(REPO / "deploy" / "dagster.yaml", home / "dagster.yaml")
+    if overrides:
+        config = yaml.safe_load((home / "dagster.yaml").read_text())
+        (home / "dagster.yaml").write_text(yaml.safe_dump({**config, **overrides}))
     saved = {k: os.environ.get(k) for k in server.env(db)}
     os.environ.update(server.env(db))
     try:
