@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from cm3d_pipeline.errors import Cm3dError, DatasetError
 from cm3d_pipeline.geometry import make_transform, matrix_to_quat
 from cm3d_pipeline.paths import MAX_NAME, SCENE_NAME_RULE, valid_scene_name
+from cm3d_pipeline.sensors.image_header import has_end_marker
 from cm3d_pipeline.sensors.records import CameraInfo, Lane
 
 logger = logging.getLogger(__name__)
@@ -273,7 +274,7 @@ def write_scene(plan: ScenePlan, out_dir: Path, read_points: PointReader, *, ove
     events.sort(key=lambda e: (e[0], e[1]))
     if not events:
         raise Cm3dError(f"scene {plan.name}: nothing to write")
-    n_boxes = 0
+    n_boxes, cut_off = 0, []
     with SceneLogWriter(path, scene_name=plan.name, dataset=plan.dataset, cameras=plan.cameras,
                         T_ego_from_lidar=plan.T_ego_from_lidar, description=plan.description,
                         overwrite=overwrite) as writer:
@@ -288,13 +289,20 @@ def write_scene(plan: ScenePlan, out_dir: Path, read_points: PointReader, *, ove
                 if done % 50 == 0:
                     logger.info("%s: %d/%d sweeps written", plan.name, done, len(plan.sweeps))
             elif isinstance(item, ImageSource):
+                data = _read_bytes(item.path)
+                if not has_end_marker(data):
+                    cut_off.append(item.path)
                 writer.write_camera(item.camera, item.timestamp_ns, item.T_global_from_ego,
-                                    image=_read_bytes(item.path), image_format=image_format(item.path))
+                                    image=data, image_format=image_format(item.path))
             else:
                 writer.write_annotations(item.lidar_timestamp_ns, item.boxes)
                 n_boxes += item.boxes.num_rows
         for kf in plan.keyframes:
             writer.add_keyframe(kf.token, kf.lidar_timestamp_ns, kf.camera_timestamps_ns)
+    if cut_off:  # written as they are: the reader refuses to decode them, which fails only their own keyframes
+        logger.warning("scene %s: %d image file(s) end without an end-of-image marker (cut off?), e.g. %s: a detector "
+                       "or segmenter that decodes images fails their keyframes, the others are labelled",
+                       plan.name, len(cut_off), cut_off[0])
     result = ImportResult(path=path, scene=plan.name, keyframes=len(plan.keyframes), sweeps=len(plan.sweeps),
                           images=len(plan.images), boxes=n_boxes, lanes=len(plan.lanes), dropped=dict(plan.dropped))
     logger.debug("%s", result.summary())  # `cm3d import` prints it; once is enough

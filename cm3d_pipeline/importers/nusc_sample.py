@@ -91,13 +91,13 @@ def read_pcd_bin(path: Path, num_features: int = 5, *, declared: str = "") -> tu
             which is what reading a file with another layout than the declared one gives.
     """
     try:
-        raw = np.fromfile(path, dtype=np.float32)
+        data = np.fromfile(path, dtype=np.uint8)  # bytes: fromfile as float32 would drop a partial last value
     except OSError as exc:
         raise DatasetError(path, f"cannot read ({exc.strerror})") from exc
     declared = declared or f"the pickle declares num_pts_feats {num_features}"
-    if raw.size % num_features:
-        raise DatasetError(path, f"{raw.size * 4} bytes is not a whole number of {num_features}-float32 points ({declared})")
-    raw = raw.reshape(-1, num_features)
+    if data.size % (4 * num_features):
+        raise DatasetError(path, f"{data.size} bytes is not a whole number of {num_features}-float32 points ({declared})")
+    raw = data.view(np.float32).reshape(-1, num_features)
     points = np.ascontiguousarray(raw[:, :4])
     check_plausible_points(points, path, f"is the file really {num_features} float32 per point ({declared})?")
     ring = np.ascontiguousarray(raw[:, 4]) if num_features >= 5 else None

@@ -1,4 +1,5 @@
-"""The pixel size of a compressed JPEG or PNG image from its header, without decoding it.
+"""The pixel size of a compressed JPEG or PNG image from its header, without decoding it; and
+whether the file ends as a whole image does (a cut-off copy does not).
 
 Backends that never look at pixels (the oracle detector, box masks) need only the image size;
 reading it from the header costs microseconds where a 1600x900 JPEG decode costs ~15 ms.
@@ -53,3 +54,13 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
             return (int(width), int(height)) if width and height else None
         pos += 2 + length
     return None
+
+
+def has_end_marker(data: bytes) -> bool:
+    """Whether a JPEG ends with its end-of-image marker (zero padding after it allowed) or a PNG with
+    its IEND chunk: a file cut off in a copy does not, and decoders refuse it."""
+    if data[:8] == PNG_SIGNATURE:
+        return data[-8:-4] == b"IEND"
+    if data[:2] == b"\xff\xd8":
+        return data.rstrip(b"\x00")[-2:] == b"\xff\xd9"
+    return False

@@ -150,12 +150,13 @@ def test_missing_pickle_or_lidar_file_fails_without_output(nusc_sample_dir: Path
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_truncated_lidar_file_fails_without_partial_log(nusc_sample_dir: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("size", [1234, 1003])  # 1003 bytes: 250 whole float32s, i.e. 50 whole-looking points
+def test_truncated_lidar_file_fails_without_partial_log(nusc_sample_dir: Path, tmp_path: Path, size: int) -> None:
     src = _copy_without(nusc_sample_dir, tmp_path / "src", "LIDAR_TOP")
     name = next(p.name for p in nusc_sample_dir.iterdir() if "LIDAR_TOP" in p.name)
     shutil.copyfile(nusc_sample_dir / name, src / name)
     with open(src / name, "r+b") as f:
-        f.truncate(1234)
+        f.truncate(size)
     out = tmp_path / "out"
     with pytest.raises(DatasetError, match="not a whole number of 5-float32 points"):
         import_nusc_sample(src, out)

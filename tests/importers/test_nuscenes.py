@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cm3d_pipeline.errors import DatasetError
+from cm3d_pipeline.errors import DatasetError, SensorLogError
 from cm3d_pipeline.geometry import invert_transform, transform_points
 from cm3d_pipeline.importers._nuscenes_tables import DETECTION_NAMES, NuScenesTables
 from cm3d_pipeline.importers.nuscenes import import_nuscenes
@@ -220,6 +220,24 @@ def test_an_extract_as_it_comes_imports_with_one_warning_per_missing_part(
                 want, got = a.annotations.to_pydict(), b.annotations.to_pydict()
                 assert got.pop("attribute") == [""] * len(want.pop("attribute"))  # no attribute table
                 assert got == want
+
+
+def test_a_cut_off_image_is_imported_with_a_warning_and_fails_only_its_decode(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tiny = tn.write_tiny_nuscenes(tmp_path / "root", with_map=False)
+    cut = sorted((tiny.dataroot / "samples" / "CAM_BACK").glob("scene-0001__*.jpg"))[1]  # keyframe 1's CAM_BACK
+    whole = cut.read_bytes()
+    cut.write_bytes(whole[: len(whole) // 2])
+    with caplog.at_level(logging.WARNING):
+        (result, _) = import_nuscenes(tiny.dataroot, tmp_path / "out", version=tn.VERSION)
+    warnings = [r.getMessage() for r in caplog.records if "end-of-image marker" in r.getMessage()]
+    assert len(warnings) == 1 and "scene scene-0001: 1 image file(s)" in warnings[0] and cut.name in warnings[0], warnings
+    with SceneLog(result.path) as log:
+        assert log.decode_image(log.keyframe(0).images["CAM_BACK"]).shape == (tn.IMAGE_H, tn.IMAGE_W, 3)
+        image = log.keyframe(1).images["CAM_BACK"]
+        assert image.data == whole[: len(whole) // 2]  # written as it came: the log is a faithful copy
+        with pytest.raises(SensorLogError, match=r"topic /CAM_BACK/image, .*cannot be decoded"):
+            log.decode_image(image)
 
 
 def test_the_tables_read_as_the_devkit_reads_them(tiny: tn.TinyNuScenes) -> None:

@@ -14,7 +14,7 @@ from cm3d_pipeline.labeling.detectors import camera_views, detect_keyframes
 from cm3d_pipeline.labeling.detectors.oracle import OracleDetector
 from cm3d_pipeline.labeling.segmenters import BoxSegmenter, segment_frame_detections
 from cm3d_pipeline.sensors import SceneLog
-from cm3d_pipeline.sensors.image_header import image_size
+from cm3d_pipeline.sensors.image_header import has_end_marker, image_size
 from cm3d_pipeline.synth import SynthConfig, generate_scene
 from tests.tiny_logs import write_tiny_log
 
@@ -31,6 +31,14 @@ def test_unreadable_headers_give_none() -> None:
     jpeg = cv2.imencode(".jpg", np.zeros((9, 16, 3), np.uint8))[1].tobytes()
     for data in (b"", b"\xff\xd8 not a jpeg", jpeg[:20], b"GIF89a", b"\x89PNG\r\n\x1a\n" + b"\x00" * 4):
         assert image_size(data) is None, data[:12]
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_a_cut_off_image_has_no_end_marker(ext: str) -> None:
+    data = cv2.imencode(ext, np.random.default_rng(1).integers(0, 255, (36, 64, 3), dtype=np.uint8))[1].tobytes()
+    assert has_end_marker(data) and not has_end_marker(data[:-20]) and not has_end_marker(data[: len(data) // 2])
+    assert has_end_marker(data + b"\x00" * 16) == (ext == ".jpg")  # zero padding after a JPEG's end marker is common
+    assert not has_end_marker(b"GIF89a")
 
 
 def test_a_header_that_disagrees_with_the_calibration_is_refused_without_decoding(tmp_path: Path) -> None:
