@@ -62,5 +62,5 @@ def has_end_marker(data: bytes) -> bool:
     if data[:8] == PNG_SIGNATURE:
         return data[-8:-4] == b"IEND"
     if data[:2] == b"\xff\xd8":
-        return data.rstrip(b"\x00")[-2:] == b"\xff\xd9"
+        return data[-1024:].rstrip(b"\x00")[-2:] == b"\xff\xd9"  # the tail only: no copy of the image
     return False
