@@ -9,12 +9,13 @@ connections and the copied SQLite run databases stay on in both: bench_pipeline.
 `--compare checks`: the asset-check steps in the runs ("on") or left out of every selection
 ("off"), i.e. what the checks' own steps cost Dagster. `--compare compute-logs`: Dagster's local
 compute-log manager ("on", what shows a run's stdout in the UI; 4 helper processes per run) or
-the NoOp one ("off"). Each trial labels the same synthetic scenes (oracle detector, box masks) on
+the NoOp one ("off"). `--compare bare`: both of those off at once, a bound on what the checks
+and the compute logs leave. Each trial labels the same synthetic scenes (oracle detector, box masks) on
 a fresh instance through `run_scenes`, with the trials of both modes alternating so that this
 machine's drift hits both; Dagster's part = (wall - compute - IO manager) per frame, as in
 bench_pipeline.py, fixed costs included.
 
-    python bench/bench_bookkeeping.py [--compare shortcuts|checks|compute-logs] [--backends sqlite,postgres]
+    python bench/bench_bookkeeping.py [--compare shortcuts|checks|compute-logs|bare] [--backends sqlite,postgres]
                                       [--pairs 3] [--scenes 2] [--keyframes 40] [--width 320 --height 180]
 
 Writes bench/results/bookkeeping.json (shortcuts) or bookkeeping_<compare>.json.
@@ -94,11 +95,13 @@ def check_steps(on: bool) -> Iterator[None]:
 
 OFF = {"shortcuts": "Dagster's catalogue checks, a query per partition question, a job per run, SQLite synchronous=FULL",
        "checks": "every selection without its asset checks (no check steps, no check events)",
-       "compute-logs": "Dagster's NoOpComputeLogManager instead of the local compute-log manager"}
+       "compute-logs": "Dagster's NoOpComputeLogManager instead of the local compute-log manager",
+       "bare": "both: no asset-check steps and the NoOp compute-log manager (a bound on what is left)"}
 NOOP_COMPUTE_LOGS = {"compute_logs": {"module": "dagster.core.storage.noop_compute_log_manager",
                                       "class": "NoOpComputeLogManager"}}
-COMPARES = {"shortcuts": shortcuts, "checks": check_steps, "compute-logs": lambda on: contextlib.nullcontext()}
-OFF_OVERRIDES = {"compute-logs": NOOP_COMPUTE_LOGS}  # instance settings of the "off" trials
+COMPARES = {"shortcuts": shortcuts, "checks": check_steps, "compute-logs": lambda on: contextlib.nullcontext(),
+            "bare": check_steps}
+OFF_OVERRIDES = {"compute-logs": NOOP_COMPUTE_LOGS, "bare": NOOP_COMPUTE_LOGS}  # instance settings of the "off" trials
 
 
 def trial(backend: str, server, root: Path, logs: Path, tag: str, keyframes: int, overrides: dict | None = None) -> dict:
