@@ -68,8 +68,6 @@ def check_steps(on: bool) -> Iterator[None]:
     """The runs' selections with their asset checks (on, as cm3d runs them) or without (off)."""
     import dagster as dg
 
-    from assets.checks import ASSET_CHECKS
-    from cm3d_pipeline.orchestration import definitions as d
     from cm3d_pipeline.orchestration import local_runs
 
     if on:
@@ -81,9 +79,7 @@ def check_steps(on: bool) -> Iterator[None]:
         key = ("without checks", *(item.key for item in selection))
         if key not in runner.jobs:
             chosen = dg.AssetSelection.assets(*[item.key for item in selection]).without_checks()
-            defs = dg.Definitions(jobs=[dg.define_asset_job(name=local_runs.EPHEMERAL_JOB, selection=chosen)],
-                                  assets=[*d.ALL_ASSETS, *ASSET_CHECKS], resources=runner.resources)
-            runner.jobs[key] = defs.resolve_job_def(local_runs.EPHEMERAL_JOB)
+            runner.jobs[key] = local_runs.build_job(chosen, runner.resources)
         return runner.jobs[key]
 
     local_runs.LocalRunner.job = without_checks

@@ -56,6 +56,15 @@ def quiet_run_config(log_level: str) -> dict[str, Any]:
 EPHEMERAL_JOB = "__ephemeral_asset_job__"  # the job name dagster.materialize gives its runs (kept: runs look the same)
 
 
+def build_job(selection: Any, resources: dict[str, object]) -> dg.JobDefinition:
+    """The job of `selection` (assets, or an AssetSelection) among the code location's assets and
+    checks, validated as dagster.materialize validates it."""
+    defs = dg.Definitions(jobs=[dg.define_asset_job(name=EPHEMERAL_JOB, selection=selection)],
+                          assets=[*d.ALL_ASSETS, *ASSET_CHECKS], resources=resources)
+    defs.resolve_all_job_defs()  # validates the graph and resources, as dagster.materialize does
+    return defs.resolve_job_def(EPHEMERAL_JOB)
+
+
 class LocalRunner:
     """In-process runs of selections of the code location's assets and checks on one instance with
     one resource dict, each as `dagster.materialize` runs it; a selection's job is built once
@@ -68,10 +77,7 @@ class LocalRunner:
     def job(self, selection: list) -> dg.JobDefinition:
         key = tuple(getattr(item, "key", item) for item in selection)
         if key not in self.jobs:
-            defs = dg.Definitions(jobs=[dg.define_asset_job(name=EPHEMERAL_JOB, selection=selection)],
-                                  assets=[*d.ALL_ASSETS, *ASSET_CHECKS], resources=self.resources)
-            defs.resolve_all_job_defs()  # validates the graph and resources, as dagster.materialize does
-            self.jobs[key] = defs.resolve_job_def(EPHEMERAL_JOB)
+            self.jobs[key] = build_job(selection, self.resources)
         return self.jobs[key]
 
     def materialize(self, selection: list, **kwargs: Any) -> dg.ExecuteInProcessResult:

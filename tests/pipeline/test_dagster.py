@@ -419,15 +419,13 @@ def test_local_runs_ask_each_partition_question_once_per_run_and_build_each_job_
 
     monkeypatch.setattr(internals.SqliteEventLogStorage, "has_dynamic_partition", counting)
     built: list[tuple] = []
-    job = local_runs.LocalRunner.job
+    build = local_runs.build_job
 
-    def building(self, selection: list) -> dg.JobDefinition:
-        key = tuple(a.key for a in selection)
-        if key not in self.jobs:
-            built.append(key)
-        return job(self, selection)
+    def building(selection: list, resources: dict) -> dg.JobDefinition:
+        built.append(tuple(a.key for a in selection))
+        return build(selection, resources)
 
-    monkeypatch.setattr(local_runs.LocalRunner, "job", building)
+    monkeypatch.setattr(local_runs, "build_job", building)
     (tmp_path / "home").mkdir()
     with dg.instance_for_test(temp_dir=str(tmp_path / "home")) as inst:
         results = run_scenes(inst, logs, tmp_path / "labels", log_level="CRITICAL")
